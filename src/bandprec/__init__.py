@@ -1,0 +1,35 @@
+"""bandprec: learn robot trajectories directly from the model-based trajectory loss.
+
+The robot dynamics block (:class:`DynamicsLayer`) returns the dynamic losses and a copy
+of the trajectory; its backward multiplies the whole gradient by the inverse of the
+banded Gauss–Newton matrix of the dynamic loss (Hasselbring, Frese, Röfer, Sec. 4).
+"""
+
+from . import band, dynamics, robots, stencil, workers
+from .band import NotPositiveDefiniteError
+from .kinematics import Kinematics
+from .layer import DynamicsLayer, StartGradient
+from .residuals import Residual, ResidualContext, RowScaled, TorqueEffort, TorqueLimit, VelocityLimit, default_residuals
+from .robot import Robot
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DynamicsLayer",
+    "Kinematics",
+    "NotPositiveDefiniteError",
+    "Residual",
+    "ResidualContext",
+    "Robot",
+    "RowScaled",
+    "StartGradient",
+    "TorqueEffort",
+    "TorqueLimit",
+    "VelocityLimit",
+    "band",
+    "default_residuals",
+    "dynamics",
+    "robots",
+    "stencil",
+    "workers",
+]
