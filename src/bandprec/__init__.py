@@ -5,12 +5,13 @@ of the trajectory; its backward multiplies the whole gradient by the inverse of 
 banded Gauss–Newton matrix of the dynamic loss (Hasselbring, Frese, Röfer, Sec. 4).
 """
 
-from . import band, dynamics, robots, stencil, workers
+from . import band, dynamics, metrics, robots, stencil, tasks, workers
 from .band import NotPositiveDefiniteError
 from .kinematics import Kinematics
 from .layer import DynamicsLayer, StartGradient
 from .residuals import Residual, ResidualContext, RowScaled, TorqueEffort, TorqueLimit, VelocityLimit, default_residuals
 from .robot import Robot
+from .tasks import Task, Trajectory, available_tasks, load_task, register_task
 
 __version__ = "0.1.0"
 
@@ -23,13 +24,20 @@ __all__ = [
     "Robot",
     "RowScaled",
     "StartGradient",
+    "Task",
     "TorqueEffort",
     "TorqueLimit",
+    "Trajectory",
     "VelocityLimit",
+    "available_tasks",
     "band",
     "default_residuals",
     "dynamics",
+    "load_task",
+    "metrics",
+    "register_task",
     "robots",
     "stencil",
+    "tasks",
     "workers",
 ]

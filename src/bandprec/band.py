@@ -89,8 +89,10 @@ def gauss_newton(stencils: Sequence[Stencil], n: int) -> np.ndarray:
     # ab[b, k·d + j, r] = H[k·d + j + r, k·d + j] = cols[b, k, j + r, j] (flattening δ, i): a strided view
     u1 = s_max * d
     st = cols.stride()
-    ab = cols.as_strided((bsz, n, d, u1), (st[0], st[1], d + 1, d))
-    return ab.reshape(bsz, n * d, u1).numpy()
+    ab = cols.as_strided((bsz, n, d, u1), (st[0], st[1], d + 1, d)).reshape(bsz, n * d, u1).numpy()
+    for r in range(1, u1):  # the unused corner (rows beyond N) holds zeros, not parts of skipped knots
+        ab[:, max(0, n * d - r) :, r] = 0.0
+    return ab
 
 
 def gradient(stencils: Sequence[Stencil], n: int) -> np.ndarray:
@@ -139,7 +141,7 @@ def band_to_dense(ab: np.ndarray) -> np.ndarray:
     """The symmetric dense matrices ``[B, N, N]`` of band storage ``[B, N, u+1]`` (for tests)."""
     bsz, size, u1 = ab.shape
     dense = np.zeros((bsz, size, size))
-    for r in range(u1):
+    for r in range(min(u1, size)):
         idx = np.arange(size - r)
         dense[:, idx + r, idx] = ab[:, : size - r, r]
         dense[:, idx, idx + r] = ab[:, : size - r, r]
@@ -150,7 +152,7 @@ def dense_to_band(dense: np.ndarray, u: int) -> np.ndarray:
     """Band storage ``[B, N, u+1]`` of the lower triangle of ``[B, N, N]`` matrices (for tests)."""
     bsz, size, _ = dense.shape
     ab = np.zeros((bsz, size, u + 1))
-    for r in range(u + 1):
+    for r in range(min(u + 1, size)):
         idx = np.arange(size - r)
         ab[:, : size - r, r] = dense[:, idx + r, idx]
     return ab

@@ -220,15 +220,15 @@ class DynamicsLayer(nn.Module):
         super().__init__()
         if not isinstance(robot, Robot):
             raise ValueError(f"robot must be a bandprec.Robot, got {type(robot).__name__}")
-        if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
+        if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
-        if not (isinstance(damping, (int, float)) and np.isfinite(damping) and damping >= 0):
+        if isinstance(damping, bool) or not (isinstance(damping, (int, float)) and np.isfinite(damping) and damping >= 0):
             raise ValueError(f"damping must be a non-negative number, got {damping!r}")
         if start_gradient not in ("none", "exact"):
             raise ValueError(f"start_gradient must be 'none' or 'exact', got {start_gradient!r}")
         if threads is not None and (int(threads) != threads or threads < 1):
             raise ValueError(f"threads must be a positive integer, got {threads!r}")
-        if int(workers) != workers or workers < 0:
+        if isinstance(workers, bool) or int(workers) != workers or workers < 0:
             raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
         if residuals is None:
             residuals = default_residuals(torque_limit_fraction, velocity_limit_fraction)
@@ -249,10 +249,8 @@ class DynamicsLayer(nn.Module):
 
     @property
     def half_bandwidth(self) -> int:
-        """u of the Gauss–Newton band: S·D - 1 (3D - 1 for the paper's terms)."""
-        lo = min(t.offsets[0] for t in self._spec.terms)
-        hi = max(t.offsets[-1] for t in self._spec.terms)
-        return (hi - lo + 1) * self.robot.dof - 1
+        """u of the Gauss–Newton band: S·D - 1 for the widest stencil S (3D - 1 for the paper's terms)."""
+        return max(len(t.offsets) for t in self._spec.terms) * self.robot.dof - 1
 
     def forward(self, q: torch.Tensor, q_start: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """``q`` ``[B, T, D]`` (q_1..q_T), ``q_start`` ``[B, 2, D]`` (q_{-1}, q_0) or ``[B, D]`` (at rest).
@@ -275,6 +273,8 @@ class DynamicsLayer(nn.Module):
             raise ValueError(f"q must have shape [B, T, {d}] (batch, knots, joints), got {list(q.shape)}")
         if q.shape[1] < 2:
             raise ValueError(f"q needs at least T = 2 knots, got T = {q.shape[1]}")
+        if q.shape[0] < 1:
+            raise ValueError("q holds no trajectory (batch size 0)")
         bsz = q.shape[0]
         if q_start.shape == (bsz, d):
             q_start = q_start.unsqueeze(1).expand(bsz, 2, d)
@@ -299,12 +299,13 @@ class DynamicsLayer(nn.Module):
         """The backward of the batch, its shares spread over the helper processes."""
         if self._pool is None or rctx.batch < 2:
             return self._spec.gradients(rctx, residuals, weights, task, want_start)
-        shares = self._pool.shares(rctx.batch)
-        for k, sl in enumerate(shares[:-1]):
+        *theirs, own = self._pool.shares(rctx.batch)
+        busy = [k for k, sl in enumerate(theirs) if sl.stop > sl.start]
+        for k in busy:
+            sl = theirs[k]
             self._pool.submit(k, rctx.q[sl], rctx.q_start[sl], weights[sl], task[sl], want_start)
-        own = shares[-1]
         parts = [self._spec.gradients(rctx.subset(own), [r[own] for r in residuals], weights[own], task[own], want_start)]
-        parts = [self._pool.result(k) for k in range(len(shares) - 1)] + parts
+        parts = [self._pool.result(k) for k in busy] + parts
         grad = np.concatenate([p[0] for p in parts])
         grad_start = None if parts[0][1] is None else np.concatenate([p[1] for p in parts])
         return grad, grad_start

@@ -1,0 +1,156 @@
+"""Reaching: a UR10 starts at rest, brings its tool to a target by ``reach_time`` and stops there.
+
+The smallest complete bandprec task, and the worked example of docs/plugins.md. The task
+input is the target position p* (and, with ``orientation``, a tool axis direction); the
+network maps it to the whole trajectory, added to a learnable start configuration q_0
+(a voluntary task parameter, paper Sec. 1.2). The task loss is the squared distance of
+the tool frame to p* at every knot from ``reach_time`` to the end (the robot holds it).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+import bandprec
+from bandprec import Kinematics, Task, Trajectory
+
+__all__ = ["Reaching", "ReachingNet"]
+
+#: A start pose with the tool pointing down, in front of the robot.
+START = (0.0, -1.2, 1.6, -1.97, -1.57, 0.0)
+#: The target box in the robot's base frame (m): x, y, z ranges.
+BOX = ((0.55, 0.95), (-0.25, 0.55), (0.15, 0.55))
+DOWN = (0.0, 0.0, -1.0)
+
+
+class ReachingNet(nn.Module):
+    """Task input → trajectory: an MLP on the target scaled to [-1, 1]³, added to the learnable start q_0."""
+
+    def __init__(self, knots: int, inputs: int, hidden: int, start: torch.Tensor, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.knots, self.dof = knots, len(start)
+        self.q0 = nn.Parameter(start.clone())
+        self.register_buffer("centre", (low + high) / 2)
+        self.register_buffer("scale", (high - low) / 2)
+        self.net = nn.Sequential(
+            nn.Linear(inputs, hidden), nn.LeakyReLU(), nn.Linear(hidden, hidden), nn.LeakyReLU(),
+            nn.Linear(hidden, knots * self.dof),
+        )
+        nn.init.zeros_(self.net[-1].weight)  # start from "stay at q_0"
+        nn.init.zeros_(self.net[-1].bias)
+        self.to(torch.float64)
+
+    def forward(self, inputs: torch.Tensor) -> Trajectory:
+        x = torch.cat([(inputs[:, :3] - self.centre) / self.scale, inputs[:, 3:]], dim=1)
+        q = self.q0 + self.net(x).view(-1, self.knots, self.dof)
+        return Trajectory(q=q, q_start=self.q0.expand(len(inputs), self.dof))
+
+
+class Reaching(Task):
+    """Reach a target position (optionally with the tool axis along a direction) and hold it."""
+
+    description = "UR10 reaches a sampled target at a given time and stops there (the minimal example)"
+    default_options = {
+        "knots": 125,  # T: 1.0 s at 125 Hz
+        "reach_time": 0.8,  # s; the target must be held from here to the end
+        "orientation": False,  # also align the tool's z axis with a sampled direction near "down"
+        "hidden": 128,
+        "position_weight": 1.0e4,
+        "orientation_weight": 10.0,
+        "frame": "tool0",
+        "test_grid": 5,  # test set: test_grid³ targets on a regular grid over the box
+    }
+    default_train = {"steps": 3000, "lr": 5e-4, "lr_decay": 0.9, "lr_decay_every": 300, "batch_size": 16}
+
+    def __init__(self, **options: object) -> None:
+        super().__init__(**options)
+        self._robot = bandprec.robots.ur10()
+        self.kinematics = Kinematics(self._robot)
+        self.frame = self.kinematics.frame_id(str(self.options["frame"]))
+        self.knots = int(self.options["knots"])
+        self.reach_knot = round(float(self.options["reach_time"]) / self.dt)
+        if not 1 <= self.reach_knot <= self.knots:
+            raise ValueError(f"reach_time must lie within the trajectory (0, {self.knots * self.dt:g}] s")
+        self.low = torch.tensor([b[0] for b in BOX], dtype=torch.float64)
+        self.high = torch.tensor([b[1] for b in BOX], dtype=torch.float64)
+
+    @property
+    def robot(self) -> bandprec.Robot:
+        return self._robot
+
+    @property
+    def dt(self) -> float:
+        return 0.008
+
+    @property
+    def input_size(self) -> int:
+        return 6 if self.options["orientation"] else 3
+
+    def _directions(self, u: torch.Tensor) -> torch.Tensor:
+        """Unit vectors within 30° of "down" from uniform numbers u ``[N, 2]``."""
+        cos_max = math.cos(math.radians(30.0))
+        cos_t = 1 - u[:, 0] * (1 - cos_max)
+        sin_t = torch.sqrt(1 - cos_t**2)
+        phi = 2 * math.pi * u[:, 1]
+        return torch.stack([sin_t * torch.cos(phi), sin_t * torch.sin(phi), -cos_t], dim=1)
+
+    def sample(self, batch: int, generator: torch.Generator) -> torch.Tensor:
+        u = torch.rand(batch, 3, generator=generator, dtype=torch.float64)
+        target = self.low + u * (self.high - self.low)
+        if not self.options["orientation"]:
+            return target
+        return torch.cat([target, self._directions(torch.rand(batch, 2, generator=generator, dtype=torch.float64))], 1)
+
+    def build_model(self) -> nn.Module:
+        start = torch.tensor(START, dtype=torch.float64)
+        return ReachingNet(self.knots, self.input_size, int(self.options["hidden"]), start, self.low, self.high)
+
+    def loss_terms(self, inputs: torch.Tensor, trajectory: Trajectory, q_out: torch.Tensor) -> dict[str, torch.Tensor]:
+        hold = q_out[:, self.reach_knot - 1 :]  # knots reach_knot..T
+        position, rotation = self.kinematics.placement(hold, self.frame)
+        terms = {"position": (position - inputs[:, None, :3]).square().sum(-1).mean(1)}
+        if self.options["orientation"]:
+            terms["orientation"] = (rotation[..., 2] - inputs[:, None, 3:]).square().sum(-1).mean(1)
+        return terms
+
+    def weights(self, step: int) -> dict[str, float]:
+        w = {**bandprec.tasks.PAPER_DYNAMICS_WEIGHTS, "position": float(self.options["position_weight"])}
+        if self.options["orientation"]:
+            w["orientation"] = float(self.options["orientation_weight"])
+        return w
+
+    def test_inputs(self) -> torch.Tensor:
+        n = int(self.options["test_grid"])
+        axes = [torch.linspace(lo, hi, n, dtype=torch.float64) for lo, hi in BOX]
+        targets = torch.cartesian_prod(*axes)
+        if not self.options["orientation"]:
+            return targets
+        g = torch.Generator().manual_seed(12345)  # fixed directions for the test set
+        return torch.cat([targets, self._directions(torch.rand(len(targets), 2, generator=g, dtype=torch.float64))], 1)
+
+    @torch.no_grad()
+    def evaluate(self, model: nn.Module, inputs: torch.Tensor) -> dict[str, float]:
+        traj = model(inputs)
+        position, rotation = self.kinematics.placement(traj.q[:, self.reach_knot - 1 :], self.frame)
+        error = (position - inputs[:, None, :3]).norm(dim=-1)  # [N, hold knots]
+        at_reach, worst = error[:, 0].numpy() * 1e3, error.max(dim=1).values.numpy() * 1e3
+        torque, velocity = bandprec.metrics.limit_ratios(self._robot, self.dt, traj.q, traj.q_start)
+        metrics = {
+            "test_targets": float(len(inputs)),
+            "position_error_mean_mm": float(at_reach.mean()),
+            "position_error_p95_mm": float(np.percentile(at_reach, 95)),
+            "position_error_max_mm": float(at_reach.max()),
+            "hold_error_max_mm": float(worst.max()),
+            "torque_limit_exceeded": float((torque > 1).sum()),
+            "velocity_limit_exceeded": float((velocity > 1).sum()),
+            "max_torque_ratio": float(torque.max()),
+            "max_velocity_ratio": float(velocity.max()),
+        }
+        if self.options["orientation"]:
+            cos = (rotation[:, 0, :, 2] * inputs[:, 3:]).sum(-1).clamp(-1, 1)
+            metrics["axis_error_mean_deg"] = float(torch.rad2deg(torch.acos(cos)).mean())
+        return metrics
