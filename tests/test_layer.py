@@ -822,3 +822,24 @@ def test_robot_from_urdf_loads_the_ur10():
     r = bandprec.Robot.from_urdf(ur10_urdf(), **_limits())
     assert r.dof == 6 and r.model.nq == 6
     assert r.joint_names[0] == "shoulder_pan_joint"
+
+
+def test_worker_errors_name_the_sample_in_the_whole_batch():
+    """A sample whose matrix is singular is named by its index in the batch, in any process's share."""
+    robot = bandprec.robots.ur10()
+    q = torch.tensor([0.0, -1.2, 1.6, -1.97, -1.57, 0.0], dtype=torch.float64).expand(4, 5, 6).clone().requires_grad_()
+    for workers in (0, 1):
+        layer = bandprec.DynamicsLayer(robot, dt=0.008, workers=workers)
+        try:
+            for bad in (0, 3):
+                q_out, losses = layer(q, q.detach()[:, 0])
+                w = torch.ones(4, dtype=torch.float64)
+                w[bad] = 0.0  # no dynamics weight and no damping: H of sample `bad` is zero
+                with pytest.raises(bandprec.NotPositiveDefiniteError, match=f"batch element {bad} ") as info:
+                    (w * losses["torque"]).sum().backward()
+                assert info.value.sample == bad
+            q_out, losses = layer(q, q.detach()[:, 0])  # the layer still works afterwards
+            losses["torque"].sum().backward()
+            assert torch.isfinite(q.grad).all()
+        finally:
+            layer.close()

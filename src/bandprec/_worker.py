@@ -2,7 +2,8 @@
 
 Pickled tuples on stdin, one pickled reply per message on stdout:
 ("init", sys_path, pickled_callable) → ("ok",); ("run", args) → ("ok", callable(*args)).
-Any exception is replied as ("error", text). The process ends at the end of its input.
+Any exception is replied as ("error", text, exception) (the exception itself only if it
+pickles). The process ends at the end of its input.
 """
 
 import pickle
@@ -27,8 +28,12 @@ def main() -> None:
             else:
                 reply = ("ok", fn(*msg[1]))
         except Exception as exc:
-            reply = ("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=-3)}")
-        pickle.dump(reply, stdout, protocol=pickle.HIGHEST_PROTOCOL)
+            reply = ("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=-3)}", exc)
+        try:
+            data = pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:  # an exception that does not pickle travels as text
+            data = pickle.dumps(reply[:2], protocol=pickle.HIGHEST_PROTOCOL)
+        stdout.write(data)
         stdout.flush()
 
 

@@ -33,11 +33,15 @@ class NotPositiveDefiniteError(np.linalg.LinAlgError):
     def __init__(self, sample: int, minor: int, size: int) -> None:
         self.sample = sample
         self.minor = minor
+        self.size = size
         super().__init__(
             f"the Gauss-Newton matrix of batch element {sample} is not positive definite "
             f"(leading minor {minor} of {size}); give the torque term a positive weight "
             "or the layer a positive damping"
         )
+
+    def __reduce__(self) -> tuple:
+        return (type(self), (self.sample, self.minor, self.size))
 
 
 #: One block stencil of H's sum: (blocks ``[B, rows, m, S, d]``, weights or coefficients

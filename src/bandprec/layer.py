@@ -304,8 +304,23 @@ class DynamicsLayer(nn.Module):
         for k in busy:
             sl = theirs[k]
             self._pool.submit(k, rctx.q[sl], rctx.q_start[sl], weights[sl], task[sl], want_start)
-        parts = [self._spec.gradients(rctx.subset(own), [r[own] for r in residuals], weights[own], task[own], want_start)]
-        parts = [self._pool.result(k) for k in busy] + parts
+        jobs = [(None, own.start)] + [(k, theirs[k].start) for k in busy]  # own share while the helpers work
+        parts, errors = [], []
+        for k, start in jobs:  # every helper's reply is collected, even after an error
+            try:
+                if k is None:
+                    sub = rctx.subset(own)
+                    part = self._spec.gradients(sub, [r[own] for r in residuals], weights[own], task[own], want_start)
+                else:
+                    part = self._pool.result(k)
+                parts.append((start, part))
+            except band.NotPositiveDefiniteError as exc:  # name the sample in the whole batch
+                errors.append(band.NotPositiveDefiniteError(exc.sample + start, exc.minor, exc.size))
+            except Exception as exc:
+                errors.append(exc)
+        if errors:
+            raise errors[0]
+        parts = [p for _, p in sorted(parts, key=lambda sp: sp[0])]
         grad = np.concatenate([p[0] for p in parts])
         grad_start = None if parts[0][1] is None else np.concatenate([p[1] for p in parts])
         return grad, grad_start

@@ -131,6 +131,7 @@ TaskFactory = Callable[..., Task]
 
 _registry: dict[str, TaskFactory] = {}
 _descriptions: dict[str, str] = {}
+_failed: set[str] = set()  # entry points that failed to load (warned about once)
 
 
 class UnknownTaskError(ValueError):
@@ -149,11 +150,12 @@ def register_task(name: str, factory: TaskFactory, *, description: str | None = 
 
 def _discover() -> None:
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name in _registry:
+        if ep.name in _registry or ep.value in _failed:
             continue
         try:
             factory = ep.load()
         except Exception as exc:  # a broken plugin must not take the others down
+            _failed.add(ep.value)
             warnings.warn(f"bandprec: task plugin {ep.name!r} ({ep.value}) failed to load: {exc!r}", stacklevel=3)
             continue
         register_task(ep.name, factory)

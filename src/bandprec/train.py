@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from .band import NotPositiveDefiniteError
 from .layer import DynamicsLayer
 from .tasks import Task, load_task
 
@@ -427,7 +428,15 @@ def _train_step(
         raise ValueError(f"task {config.task!r} gives no weight for the terms {sorted(missing)}")
     total = sum(weights[k] * v.mean() for k, v in terms.items())
     optimizer.zero_grad(set_to_none=True)
-    total.backward()
+    if not math.isfinite(float(total.detach())):
+        raise FloatingPointError(f"the loss became {float(total.detach())} at step {step + 1}; lower the learning rate")
+    try:
+        total.backward()
+    except NotPositiveDefiniteError as exc:
+        raise FloatingPointError(
+            f"training diverged at step {step + 1} (loss {float(total.detach()):.3g}, {exc}); "
+            "lower the learning rate or add damping"
+        ) from None
     if config.clip_grad_norm is not None:
         params = [p for g in optimizer.param_groups for p in g["params"]]
         torch.nn.utils.clip_grad_norm_(params, config.clip_grad_norm)
@@ -435,8 +444,6 @@ def _train_step(
     row = {"total": float(total.detach())}
     row.update({k: float(v.detach().mean()) for k, v in terms.items()})
     row.update({f"w_{k}": float(w) for k, w in weights.items()})
-    if not math.isfinite(row["total"]):
-        raise FloatingPointError(f"the loss became {row['total']} at step {step + 1}; lower the learning rate")
     return row
 
 

@@ -97,6 +97,8 @@ def _receive(proc: subprocess.Popen) -> tuple:
     except EOFError:
         raise WorkerError(f"a bandprec worker process ended (exit code {proc.wait()}); use workers=0") from None
     if reply[0] == "error":
+        if len(reply) > 2 and isinstance(reply[2], (ValueError, ArithmeticError, np.linalg.LinAlgError)):
+            raise reply[2]  # an error about the input: the same as in this process
         raise WorkerError(f"a bandprec worker process failed: {reply[1]}")
     return reply
 

@@ -1,0 +1,89 @@
+"""The task registry: register_task, entry-point discovery, broken plugins, unknown names."""
+
+from __future__ import annotations
+
+import sys
+import textwrap
+
+import pytest
+from _toy import Toy
+
+import bandprec
+from bandprec import tasks
+
+
+@pytest.fixture
+def clean_registry(monkeypatch):
+    monkeypatch.setattr(tasks, "_registry", {})
+    monkeypatch.setattr(tasks, "_descriptions", {})
+    monkeypatch.setattr(tasks, "_failed", set())
+
+
+def _fake_distribution(root, name, entry_points, modules):
+    """A distribution importlib.metadata finds on sys.path: a .dist-info folder plus modules."""
+    info = root / f"{name}-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 0.1\n")
+    lines = "\n".join(f"{k} = {v}" for k, v in entry_points.items())
+    (info / "entry_points.txt").write_text(f"[bandprec.tasks]\n{lines}\n")
+    for module, source in modules.items():
+        (root / f"{module}.py").write_text(textwrap.dedent(source))
+
+
+def test_register_and_load(clean_registry):
+    bandprec.register_task("toy", Toy)
+    assert bandprec.available_tasks()["toy"] == "toy task for tests"
+    task = bandprec.load_task("toy", knots=3)
+    assert isinstance(task, Toy) and task.options["knots"] == 3
+
+
+def test_unknown_task_lists_known_ones(clean_registry):
+    bandprec.register_task("toy", Toy)
+    with pytest.raises(tasks.UnknownTaskError, match=r"unknown task 'nope'; known tasks: .*toy"):
+        bandprec.load_task("nope")
+
+
+def test_unknown_option_is_named(clean_registry):
+    bandprec.register_task("toy", Toy)
+    with pytest.raises(ValueError, match=r"unknown options \['colour'\].*known: \['knots'\]"):
+        bandprec.load_task("toy", colour="red")
+
+
+def test_bad_registrations(clean_registry):
+    with pytest.raises(ValueError, match="identifier"):
+        bandprec.register_task("not a name", Toy)
+    with pytest.raises(ValueError, match="not callable"):
+        bandprec.register_task("x", 42)
+    bandprec.register_task("notask", lambda: object())
+    with pytest.raises(ValueError, match="not a bandprec.Task"):
+        bandprec.load_task("notask")
+
+
+def test_entry_point_discovery_and_broken_plugin(clean_registry, tmp_path, monkeypatch):
+    _fake_distribution(
+        tmp_path,
+        "fake_bandprec_plugins",
+        {"faketoy": "fake_toy_plugin:FakeToy", "broken": "fake_broken_plugin:Task"},
+        {
+            "fake_toy_plugin": """
+                import sys
+                sys.path.insert(0, %r)
+                from _toy import Toy
+                class FakeToy(Toy):
+                    description = "a task found through its entry point"
+            """ % str(__import__("pathlib").Path(__file__).parent),
+            "fake_broken_plugin": "raise ImportError('this plugin is broken on purpose')\n",
+        },
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.warns(UserWarning, match=r"task plugin 'broken' \(fake_broken_plugin:Task\) failed to load.*broken on purpose"):
+        known = bandprec.available_tasks()
+    assert known["faketoy"] == "a task found through its entry point"
+    assert "broken" not in known
+    assert type(bandprec.load_task("faketoy")).__name__ == "FakeToy"  # no second warning (error on warnings)
+    for mod in ("fake_toy_plugin", "fake_broken_plugin"):
+        sys.modules.pop(mod, None)
+
+
+def test_installed_reaching_plugin_is_discovered():
+    assert "reaching" in bandprec.available_tasks()
