@@ -20,6 +20,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from .residuals import Residual
 from .robot import Robot
 
 __all__ = [
@@ -109,8 +110,16 @@ class Task(ABC):
 
     # -- schedules and optimizer groups (optional) -------------------------------------
     def weights(self, step: int) -> dict[str, float]:
-        """Weight of every term (dynamics and task) at ``step``; default: the paper's dynamics weights, task terms 1."""
+        """Weight of every term (dynamics and task) at ``step``; every term needs one.
+
+        The default gives only the paper's dynamics weights (Sec. 5.4): a task with loss
+        terms must override it.
+        """
         return dict(PAPER_DYNAMICS_WEIGHTS)
+
+    def residuals(self) -> list[Residual] | None:
+        """The dynamics layer's residual terms; ``None`` (default): the paper's three (eqs. 7, 9, 10)."""
+        return None
 
     def param_groups(self, model: nn.Module) -> list[dict[str, Any]]:
         """Optimizer parameter groups; a group's ``lr_scale`` multiplies the trainer's learning rate."""

@@ -165,6 +165,7 @@ def build_layer(task: Task, config: TrainConfig) -> DynamicsLayer:
         damping=config.damping,
         start_gradient=config.start_gradient,  # type: ignore[arg-type]
         precondition=config.precondition,
+        residuals=task.residuals(),
         workers=config.workers,
     )
 

@@ -1,4 +1,4 @@
-"""Reaching: a UR10 starts at rest, brings its tool to a target by ``reach_time`` and stops there.
+"""Reaching: a UR10 starts at rest, brings its tool to a target and stops there.
 
 The smallest complete bandprec task, and the worked example of docs/plugins.md. The task
 input is the target position p* (and, with ``orientation``, a tool axis direction); the
@@ -56,7 +56,7 @@ class Reaching(Task):
     description = "UR10 reaches a sampled target at a given time and stops there (the minimal example)"
     default_options = {
         "knots": 125,  # T: 1.0 s at 125 Hz
-        "reach_time": 0.8,  # s; the target must be held from here to the end
+        "reach_time": None,  # s; the target must be held from here to the end (None: the last knot)
         "orientation": False,  # also align the tool's z axis with a sampled direction near "down"
         "hidden": 128,
         "position_weight": 1.0e4,
@@ -72,7 +72,8 @@ class Reaching(Task):
         self.kinematics = Kinematics(self._robot)
         self.frame = self.kinematics.frame_id(str(self.options["frame"]))
         self.knots = int(self.options["knots"])
-        self.reach_knot = round(float(self.options["reach_time"]) / self.dt)
+        reach = self.options["reach_time"]
+        self.reach_knot = self.knots if reach is None else round(float(reach) / self.dt)
         if not 1 <= self.reach_knot <= self.knots:
             raise ValueError(f"reach_time must lie within the trajectory (0, {self.knots * self.dt:g}] s")
         self.low = torch.tensor([b[0] for b in BOX], dtype=torch.float64)

@@ -1,0 +1,127 @@
+"""The bandprec command: listing, training, evaluation, kill-and-resume, one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).with_name("bandprec")
+TINY = {"task_options": {"knots": 8, "hidden": 8, "test_grid": 2}, "workers": 0, "checkpoint_every": 2}
+
+
+def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN), *args], capture_output=True, text=True, timeout=timeout)
+
+
+def one_line_error(proc: subprocess.CompletedProcess, pattern: str) -> None:
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("bandprec: error: "), proc.stderr
+    assert "Traceback" not in proc.stderr
+    import re
+
+    assert re.search(pattern, lines[0]), lines[0]
+
+
+@pytest.fixture
+def tiny_config(tmp_path):
+    path = tmp_path / "tiny.json"
+    path.write_text(json.dumps(TINY))
+    return path
+
+
+def test_tasks_lists_reaching():
+    proc = run("tasks")
+    assert proc.returncode == 0
+    assert any(line.startswith("reaching ") for line in proc.stdout.splitlines())
+
+
+@pytest.mark.parametrize("sub", [[], ["tasks"], ["train"], ["eval"]])
+def test_help(sub):
+    proc = run(*sub, "--help")
+    assert proc.returncode == 0 and "usage: bandprec" in proc.stdout
+
+
+def test_train_eval_round_trip(tmp_path, tiny_config):
+    out = tmp_path / "run"
+    proc = run("train", "reaching", "--steps", "3", "--config", str(tiny_config), "--out", str(out), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert (out / "model.pt").is_file() and (out / "log.csv").is_file() and (out / "config.json").is_file()
+    proc = run("eval", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "position_error_mean_mm" in proc.stdout
+    metrics = json.loads((out / "eval.json").read_text())
+    assert metrics["test_targets"] == 8.0 and metrics["position_error_mean_mm"] > 0
+
+
+def test_kill_and_resume(tmp_path, tiny_config):
+    out = tmp_path / "run"
+    cmd = [str(BIN), "train", "reaching", "--steps", "400", "--config", str(tiny_config), "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (out / "checkpoint.pt").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert not (out / "model.pt").exists()
+    import torch
+
+    saved = torch.load(out / "checkpoint.pt", weights_only=True)["step"]
+    logged = len((out / "log.csv").read_text().splitlines()) - 1
+    assert logged >= saved  # the steps after the checkpoint are lost, no more
+    done = run("train", "reaching", "--steps", str(saved + 6), "--out", str(out), "--resume", "--quiet")
+    assert done.returncode == 0, done.stderr
+    assert (out / "model.pt").is_file()
+    steps = [int(line.split(",")[0]) for line in (out / "log.csv").read_text().splitlines()[1:]]
+    assert steps == list(range(1, saved + 7))  # one row per step, none lost or duplicated
+
+
+def test_ctrl_c_checkpoints_and_tells_how_to_resume(tmp_path, tiny_config):
+    out = tmp_path / "run"
+    cmd = [str(BIN), "train", "reaching", "--steps", "100000", "--config", str(tiny_config), "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (out / "checkpoint.pt").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "--resume" in stdout and "Traceback" not in stderr
+
+
+def test_errors_are_one_line(tmp_path, tiny_config):
+    one_line_error(run("train", "nosuchtask"), r"unknown task 'nosuchtask'; known tasks: .*reaching")
+    one_line_error(run("eval", str(tmp_path / "missing")), "no such run directory")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    one_line_error(run("train", "reaching", "--config", str(bad)), "cannot parse config file")
+    bad.write_text(json.dumps({"lr": -1}))
+    one_line_error(run("train", "reaching", "--config", str(bad), "--out", str(tmp_path / "x")), "lr must be positive")
+    one_line_error(run("train", "reaching", "--steps", "-3", "--out", str(tmp_path / "y")), "steps must be")
+    one_line_error(run("train", "reaching", "--out", str(tmp_path / "nothing"), "--resume"), "no run to resume")
+    out = tmp_path / "run"
+    assert run("train", "reaching", "--steps", "2", "--config", str(tiny_config), "--out", str(out), "--quiet").returncode == 0
+    (out / "model.pt").write_bytes(b"garbage")
+    one_line_error(run("eval", str(out)), "not a readable bandprec checkpoint")
+    one_line_error(run("train", "reaching", "--config", str(tiny_config), "--out", str(out)), "already holds a run")
+
+
+def test_argument_errors_exit_nonzero():
+    proc = run("train")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    proc = run("frobnicate")
+    assert proc.returncode == 2 and "invalid choice" in proc.stderr
+
+
+@pytest.mark.skipif(os.name != "posix", reason="signals")
+def test_module_entry_point():
+    proc = subprocess.run([sys.executable, "-m", "bandprec.cli", "tasks"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "reaching" in proc.stdout
