@@ -23,21 +23,30 @@ __all__ = ["Reaching", "ReachingNet"]
 #: A start pose with the tool pointing down, in front of the robot.
 START = (0.0, -1.2, 1.6, -1.97, -1.57, 0.0)
 #: The target box in the robot's base frame (m): x, y, z ranges.
-BOX = ((0.55, 0.95), (-0.25, 0.55), (0.15, 0.55))
+BOX = ((0.6, 0.9), (-0.15, 0.45), (0.2, 0.5))
 DOWN = (0.0, 0.0, -1.0)
 
 
 class ReachingNet(nn.Module):
     """Task input → trajectory: an MLP on the target scaled to [-1, 1]³, added to the learnable start q_0."""
 
-    def __init__(self, knots: int, inputs: int, hidden: int, start: torch.Tensor, low: torch.Tensor, high: torch.Tensor):
+    def __init__(
+        self,
+        knots: int,
+        inputs: int,
+        hidden: int,
+        start: torch.Tensor,
+        low: torch.Tensor,
+        high: torch.Tensor,
+        activation: type[nn.Module] = nn.SiLU,
+    ):
         super().__init__()
         self.knots, self.dof = knots, len(start)
         self.q0 = nn.Parameter(start.clone())
         self.register_buffer("centre", (low + high) / 2)
         self.register_buffer("scale", (high - low) / 2)
         self.net = nn.Sequential(
-            nn.Linear(inputs, hidden), nn.LeakyReLU(), nn.Linear(hidden, hidden), nn.LeakyReLU(),
+            nn.Linear(inputs, hidden), activation(), nn.Linear(hidden, hidden), activation(),
             nn.Linear(hidden, knots * self.dof),
         )
         nn.init.zeros_(self.net[-1].weight)  # start from "stay at q_0"
@@ -59,7 +68,9 @@ class Reaching(Task):
         "reach_time": None,  # s; the target must be held from here to the end (None: the last knot)
         "orientation": False,  # also align the tool's z axis with a sampled direction near "down"
         "hidden": 128,
+        "activation": "silu",  # silu | tanh | leaky_relu: smooth activations fit the smooth IK map better
         "position_weight": 1.0e4,
+        "dynamics_weights": {"torque": 1.0, "torque_limit": 1.0, "velocity_limit": 5.0},  # α_τ, α_τ*, α_q̇*
         "orientation_weight": 10.0,
         "frame": "tool0",
         "test_grid": 5,  # test set: test_grid³ targets on a regular grid over the box
@@ -108,7 +119,13 @@ class Reaching(Task):
 
     def build_model(self) -> nn.Module:
         start = torch.tensor(START, dtype=torch.float64)
-        return ReachingNet(self.knots, self.input_size, int(self.options["hidden"]), start, self.low, self.high)
+        activations = {"silu": nn.SiLU, "tanh": nn.Tanh, "leaky_relu": nn.LeakyReLU}
+        if self.options["activation"] not in activations:
+            raise ValueError(f"activation must be one of {sorted(activations)}, got {self.options['activation']!r}")
+        return ReachingNet(
+            self.knots, self.input_size, int(self.options["hidden"]), start, self.low, self.high,
+            activations[self.options["activation"]],
+        )
 
     def loss_terms(self, inputs: torch.Tensor, trajectory: Trajectory, q_out: torch.Tensor) -> dict[str, torch.Tensor]:
         hold = q_out[:, self.reach_knot - 1 :]  # knots reach_knot..T
@@ -119,7 +136,8 @@ class Reaching(Task):
         return terms
 
     def weights(self, step: int) -> dict[str, float]:
-        w = {**bandprec.tasks.PAPER_DYNAMICS_WEIGHTS, "position": float(self.options["position_weight"])}
+        w = {k: float(v) for k, v in self.options["dynamics_weights"].items()}
+        w["position"] = float(self.options["position_weight"])
         if self.options["orientation"]:
             w["orientation"] = float(self.options["orientation_weight"])
         return w

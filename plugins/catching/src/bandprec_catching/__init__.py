@@ -1,0 +1,21 @@
+"""bandprec-catching: the paper's ball-catching case study (Hasselbring, Frese, Röfer, Sec. 5)."""
+
+from .ball import base_time, flight, sample_throws
+from .networks import CatchingModel, CatchTimeNet, TrajectoryNet
+from .scene import BALL_FRAME, SceneConfig, robot, scene
+from .task import START, Catching
+
+__all__ = [
+    "BALL_FRAME",
+    "START",
+    "CatchTimeNet",
+    "Catching",
+    "CatchingModel",
+    "SceneConfig",
+    "TrajectoryNet",
+    "base_time",
+    "flight",
+    "robot",
+    "sample_throws",
+    "scene",
+]

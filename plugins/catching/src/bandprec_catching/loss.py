@@ -1,0 +1,74 @@
+"""The catching task loss (Sec. 5.2, eqs. 16–24) on the dynamics layer's ``q_out``."""
+
+from __future__ import annotations
+
+import torch
+
+from bandprec import Kinematics
+
+from .ball import GRAVITY
+
+__all__ = ["at_time", "balance", "catch_terms", "shoulder_lift"]
+
+
+def at_time(q: torch.Tensor, q_start: torch.Tensor, t: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """q(t) (eq. 4, linear between knots) and q̇(t) (eq. 5, the difference quotient around t).
+
+    ``q`` ``[B, T, D]`` (knots 1..T), ``q_start`` ``[B, D]`` (knot 0), ``t`` ``[B]`` seconds;
+    differentiable in q and t. Beyond knot T the trajectory rests at q_T.
+    """
+    knots = torch.cat([q_start[:, None], q, q[:, -1:]], dim=1)  # knots 0..T+1
+    s = (t / dt).clamp(0.0, q.shape[1])
+    k = torch.floor(s).long().clamp(max=q.shape[1])
+    frac = (s - k.to(s.dtype))[:, None]
+    idx = k[:, None, None].expand(-1, 1, q.shape[2])
+    lo = knots.gather(1, idx)[:, 0]
+    hi = knots.gather(1, idx + 1)[:, 0]
+    return lo + frac * (hi - lo), (hi - lo) / dt
+
+
+def catch_terms(
+    kin: Kinematics, frame: int, q: torch.Tensor, q_start: torch.Tensor, extras: dict[str, torch.Tensor], dt: float,
+    velocity_factor: float,
+) -> dict[str, torch.Tensor]:
+    """Position (eq. 16), velocity (eq. 17) and rotation (eq. 18) terms, each ``[B]``."""
+    qc, qdc = at_time(q, q_start, extras["t_catch"], dt)
+    position, rotation = kin.placement(qc, frame)
+    velocity, _ = kin.velocity(qc, qdc, frame)
+    p_catch, v_catch = extras["p_catch"], extras["v_catch"]
+    return {
+        "position": (position - p_catch).square().sum(-1),
+        "velocity": (velocity - velocity_factor * v_catch).square().sum(-1),
+        "rotation": torch.linalg.cross(rotation[..., 2], -v_catch).square().sum(-1),
+    }
+
+
+def balance(
+    kin: Kinematics, frame: int, q: torch.Tensor, q_start: torch.Tensor, t_catch: torch.Tensor, dt: float,
+    cos_theta_max: float, fraction: float,
+) -> torch.Tensor:
+    """The balance penalty of eq. 23, ``[B]``, summed over the knots ⌈t_catch⌉..T.
+
+    The reaction force per mass F/m = p̈ − g (eq. 20) comes from the Cartesian second
+    difference of f (eq. 21) with the gradient stopped; the gradient flows through R_z
+    in cos θ = Fᵀ R_z / ‖F‖ (eq. 22) only.
+    """
+    knots = torch.cat([q_start[:, None], q], dim=1)  # knots 0..T
+    position, rotation = kin.placement(knots, frame)
+    with torch.no_grad():
+        p = torch.cat([position, position[:, -1:]], dim=1)  # f(q_{T+1}) = f(q_T)
+        accel = (p[:, 2:] + p[:, :-2] - 2 * p[:, 1:-1]) / dt**2  # knots 1..T
+        force = accel - torch.tensor(GRAVITY, dtype=q.dtype)
+        norm = force.norm(dim=-1)
+        direction = force / norm.clamp(min=1e-9)[..., None]
+    cos = (direction * rotation[:, 1:, :, 2]).sum(-1)
+    penalty = torch.relu(norm * (cos_theta_max - fraction * cos)).square()
+    knot = torch.arange(1, q.shape[1] + 1, dtype=q.dtype)
+    after = knot[None, :] >= torch.ceil(t_catch / dt)[:, None]
+    return (penalty * after).sum(-1)
+
+
+def shoulder_lift(q: torch.Tensor, low: float, high: float) -> torch.Tensor:
+    """The footnote's self-collision term: Σ_t of the squared excess of the shoulder-lift angle over [low, high]."""
+    angle = q[..., 1]
+    return (torch.relu(angle - high) + torch.relu(low - angle)).square().sum(-1)

@@ -1,0 +1,113 @@
+"""Planning catches with a trained model: ``Catcher.load(path).plan(p0, v0)`` (Sec. 5.5)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bandprec.train import CheckpointError, load_checkpoint, save_atomic
+
+from .evaluation import refine
+from .task import Catching
+
+__all__ = ["SHIPPED_MODEL", "Catcher", "Plan", "export"]
+
+#: The model shipped inside the package (trained with the default schedule).
+SHIPPED_MODEL = "model/catcher.pt"
+#: A throw is served only if the networks' inputs lie within this many standard
+#: deviations of the training distribution's.
+MAX_Z_SCORE = 4.0
+
+
+@dataclass
+class Plan:
+    """Planned catches for N throws (world frame, SI units)."""
+
+    q: np.ndarray  #: [N, T, D] joint trajectory, knots 1..T (knot t at t·Δt after t = 0)
+    q_start: np.ndarray  #: [D] the learned start configuration, at rest
+    t_catch: np.ndarray  #: [N] catch time, s after t = 0 (0 where not ok)
+    p_catch: np.ndarray  #: [N, 3] ball position at t_catch
+    v_catch: np.ndarray  #: [N, 3] ball velocity at t_catch
+    ok: np.ndarray  #: [N] bool: false for throws the model cannot serve (their q rests at q_start)
+    dt: float = 0.008
+
+
+class Catcher:
+    """A trained catching model with its task (scene, kinematics)."""
+
+    def __init__(self, task: Catching, model: torch.nn.Module) -> None:
+        self.task = task
+        self.model = model.eval()
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str] | None = None) -> Catcher:
+        """Load an exported model (see :func:`export`); no path: the model shipped with the package."""
+        if path is None:
+            ref = resources.files("bandprec_catching").joinpath(SHIPPED_MODEL)
+            if not ref.is_file():
+                raise CheckpointError("this installation ships no trained catching model")
+            path = Path(str(ref))
+        path = Path(path)
+        if path.is_dir():  # a run directory
+            path = path / "model.pt"
+        data = load_checkpoint(path)
+        task = Catching(**data.get("task_options", {}))
+        model = task.build_model()
+        try:
+            model.load_state_dict(data["model"])
+        except (KeyError, RuntimeError) as exc:
+            raise CheckpointError(f"{path} is not a catching model: {str(exc).splitlines()[0]}") from None
+        return cls(task, model)
+
+    def _servable(self, throws: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+        from .ball import base_time, flight
+
+        p0, v0 = throws[:, :3], throws[:, 3:]
+        tb, _ = base_time(p0, v0)
+        pb, vb = flight(p0, v0, tb)
+        z = self.model.time_input(torch.cat([pb, vb, tb[:, None]], 1)).abs().amax(dim=1)
+        return ok & (z <= MAX_Z_SCORE)
+
+    @torch.no_grad()
+    def plan(self, p0: np.ndarray, v0: np.ndarray, refine: bool = True, iterations: int = 1) -> Plan:
+        """Plan catches for ``[N, 3]`` initial ball positions and velocities (at t = 0)."""
+        p0 = np.atleast_2d(np.asarray(p0, dtype=np.float64))
+        v0 = np.atleast_2d(np.asarray(v0, dtype=np.float64))
+        if p0.ndim != 2 or p0.shape[1] != 3 or p0.shape != v0.shape:
+            raise ValueError(f"p0 and v0 must both be [N, 3] arrays, got {p0.shape} and {v0.shape}")
+        if not (np.isfinite(p0).all() and np.isfinite(v0).all()):
+            raise ValueError("p0 and v0 must be finite")
+        throws = torch.from_numpy(np.concatenate([p0, v0], axis=1))
+        traj = _refined(self.task, self.model, throws, iterations if refine else 0)
+        ok = self._servable(throws, traj.extras["ok"])
+        rest = traj.q_start[:, None, :].expand_as(traj.q)
+        q = torch.where(ok[:, None, None], traj.q, rest)
+        zero = torch.zeros_like(traj.extras["t_catch"])
+        return Plan(
+            q=q.numpy().copy(),
+            q_start=traj.q_start[0].numpy().copy(),
+            t_catch=torch.where(ok, traj.extras["t_catch"], zero).numpy().copy(),
+            p_catch=torch.where(ok[:, None], traj.extras["p_catch"], 0.0).numpy().copy(),
+            v_catch=torch.where(ok[:, None], traj.extras["v_catch"], 0.0).numpy().copy(),
+            ok=ok.numpy().copy(),
+            dt=self.task.dt,
+        )
+
+
+def _refined(task: Catching, model: torch.nn.Module, throws: torch.Tensor, iterations: int):
+    return model(throws) if iterations == 0 else refine(task, model, throws, iterations)
+
+
+def export(run_dir: str | os.PathLike[str], path: str | os.PathLike[str]) -> None:
+    """Write a run's final model as a planner file (``task_options`` + weights), atomically."""
+    from bandprec.train import load_run
+
+    config, _task, model = load_run(run_dir)
+    save_atomic(
+        {"format": 1, "task": "catching", "task_options": config.task_options, "model": model.state_dict()}, Path(path)
+    )

@@ -1,0 +1,139 @@
+"""The catching task (Sec. 5): sample throws, the model of Fig. 2, the loss of eq. 24, the schedule of Sec. 5.4."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+import bandprec
+from bandprec import Kinematics, Task, Trajectory
+from bandprec.tasks import PAPER_DYNAMICS_WEIGHTS
+
+from . import loss
+from .ball import sample_throws
+from .networks import CatchingModel
+from .scene import BALL_FRAME, SceneConfig, robot
+
+__all__ = ["START", "Catching"]
+
+#: The default (and initial) start configuration: the ball centre at the middle of the target box
+#: (1.0, 0.3, 0.05) m, the bat axis against the mean ball velocity (found by a small IK solve).
+START = (-0.234, -0.487, 1.623, 1.092, -1.425, 0.0)
+
+
+class Catching(Task):
+    """A UR10 catches a ball in a torus bat and balances it until it stops (Sec. 5)."""
+
+    description = "UR10 catches a thrown ball in a torus bat and keeps it balanced (the paper's Sec. 5)"
+    default_options: Mapping[str, Any] = {
+        "knots": 225,  # T = 1.8 s
+        "velocity_factor": 0.5,  # c_v of eq. 17 (not given in the paper)
+        "weights": {"position": 1000.0, "rotation": 33.0, "shoulder_lift": 100.0},  # Sec. 5.4
+        "blend_max": 10.0,  # α_ṗ, α_b grow by blend_step per step while L_p < blend_threshold
+        "blend_step": 0.01,
+        "blend_threshold": 0.002,
+        "balance_fraction": 0.9,  # c_b of eq. 23
+        "shoulder_lift_range": [-3.0, 0.3],  # rad, the footnote's self-collision limit
+        "fixed_catch_time": False,  # ablation: t_catch = t_base
+        "learn_start": True,  # ablation: the start configuration stays at START
+        "test_grid": [5, 5, 4, 5, 4, 2],  # points per axis of the 6-D test grid (4000 states)
+    }
+    default_train: Mapping[str, Any] = {
+        "steps": 8000, "batch_size": 16, "optimizer": "SGD", "lr": 5e-4, "lr_decay": 0.9, "lr_decay_every": 100,
+    }
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        self.scene = SceneConfig()
+        self._robot = robot(self.scene)
+        self.kinematics = Kinematics(self._robot)
+        self.frame = self.kinematics.frame_id(BALL_FRAME)
+        self.knots = int(self.options["knots"])
+        self.blend = 0.0
+
+    @property
+    def robot(self) -> bandprec.Robot:
+        return self._robot
+
+    @property
+    def dt(self) -> float:
+        return 0.008
+
+    def sample(self, batch: int, generator: torch.Generator) -> torch.Tensor:
+        return sample_throws(batch, generator)
+
+    def build_model(self) -> nn.Module:
+        return CatchingModel(
+            self.knots,
+            torch.tensor(START, dtype=torch.float64),
+            fixed_catch_time=bool(self.options["fixed_catch_time"]),
+            learn_start=bool(self.options["learn_start"]),
+        )
+
+    def loss_terms(self, inputs: torch.Tensor, trajectory: Trajectory, q_out: torch.Tensor) -> dict[str, torch.Tensor]:
+        start = trajectory.q_start if trajectory.q_start.ndim == 2 else trajectory.q_start[:, 1]
+        x = trajectory.extras
+        terms = loss.catch_terms(self.kinematics, self.frame, q_out, start, x, self.dt, float(self.options["velocity_factor"]))
+        terms["balance"] = loss.balance(
+            self.kinematics, self.frame, q_out, start, x["t_catch"], self.dt,
+            self.scene.cos_theta_max, float(self.options["balance_fraction"]),
+        )
+        low, high = self.options["shoulder_lift_range"]
+        terms["shoulder_lift"] = loss.shoulder_lift(q_out, float(low), float(high))
+        return terms
+
+    def weights(self, step: int) -> dict[str, float]:
+        w = {**PAPER_DYNAMICS_WEIGHTS, **{k: float(v) for k, v in self.options["weights"].items()}}
+        w["velocity"] = w["balance"] = self.blend
+        return w
+
+    def test_weights(self) -> dict[str, float]:
+        """The weights of the reported test loss: α_ṗ = α_b = 10 (Sec. 5.5)."""
+        w = self.weights(0)
+        w["velocity"] = w["balance"] = 10.0
+        return w
+
+    def param_groups(self, model: nn.Module) -> list[dict[str, Any]]:
+        timing = list(model.catch_time.parameters())
+        ids = {id(p) for p in timing}
+        rest = [p for p in model.parameters() if id(p) not in ids]
+        return [{"params": rest, "name": "trajectory"}, {"params": timing, "name": "catch_time", "lr_scale": 0.0}]
+
+    def after_step(self, step: int, terms: Mapping[str, float], optimizer: torch.optim.Optimizer) -> None:
+        """Blend α_ṗ and α_b in (Sec. 5.4, erratum in DESIGN.md §3); the catch-time net's lr follows."""
+        if terms["position"] < float(self.options["blend_threshold"]):
+            self.blend = min(float(self.options["blend_max"]), self.blend + float(self.options["blend_step"]))
+        for group in optimizer.param_groups:
+            if group.get("name") == "catch_time":
+                group["lr_scale"] = self.blend / float(self.options["blend_max"])
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"blend": self.blend}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.blend = float(state.get("blend", 0.0))
+
+    def test_inputs(self) -> torch.Tensor:
+        """A regular grid over the 6-D box of target states, traced back 1 s (``test_grid`` points per axis)."""
+        from .ball import TARGET_POSITION_BOX, TARGET_VELOCITY_BOX, TRACE_BACK, flight
+
+        axes = [
+            torch.linspace(lo, hi, int(n), dtype=torch.float64)
+            for (lo, hi), n in zip(TARGET_POSITION_BOX + TARGET_VELOCITY_BOX, self.options["test_grid"])
+        ]
+        target = torch.cartesian_prod(*axes)
+        p0, v0 = flight(target[:, :3], target[:, 3:], torch.full((len(target),), -TRACE_BACK, dtype=torch.float64))
+        return torch.cat([p0, v0], 1)
+
+    @torch.no_grad()
+    def evaluate(self, model: nn.Module, inputs: torch.Tensor) -> dict[str, float]:
+        from .evaluation import evaluate
+
+        return evaluate(self, model, inputs)
+
+    def limit_ratios(self, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+        return bandprec.metrics.limit_ratios(self._robot, self.dt, trajectory.q, trajectory.q_start)
