@@ -22,8 +22,9 @@ install: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests $(wildcard plugins/*/tests)
 
+# The main job: plan catches for 1000 sample throws with the shipped catching model.
 demo: $(STAMP)
-	$(BIN)/python benchmarks/layer_speed.py
+	$(BIN)/python -m bandprec_catching.demo
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/layer_speed.py

@@ -1,6 +1,6 @@
 """What the preconditioner is worth: the same task and loss, trained with and without H⁻¹.
 
-    .venv/bin/python benchmarks/preconditioning.py [--task reaching] [--steps 1500] [--out runs/preconditioning]
+    .venv/bin/python benchmarks/preconditioning.py [--task reaching] [--steps 800] [--out runs/preconditioning]
 
 Trains the task's default recipe (preconditioned, plain SGD), the same with the exact
 start-knot gradient (``start_gradient="exact"``), then the plain gradient
@@ -38,24 +38,28 @@ def read_log(run_dir: Path) -> dict[str, list[float]]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="reaching")
-    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--steps", type=int, default=800)
     parser.add_argument("--out", default="runs/preconditioning")
     parser.add_argument("--plot", default="docs/img/preconditioning.png")
+    parser.add_argument("--replot", action="store_true", help="only redraw the plot from the runs in --out")
     args = parser.parse_args()
     out = Path(args.out)
     cases = {
         "preconditioned, SGD (default recipe)": {},
         "preconditioned, SGD, exact start gradient": {"start_gradient": "exact"},
     }
-    for lr in (1e-9, 1e-8, 1e-7):
+    for lr in (1e-8, 1e-7):
         cases[f"plain gradient, SGD lr={lr:g}"] = {"precondition": False, "lr": lr, "damping": 0.0}
-    for lr in (1e-4, 1e-3, 1e-2):
+    for lr in (1e-3, 1e-2):
         cases[f"plain gradient, Adam lr={lr:g}"] = {
             "precondition": False, "optimizer": "Adam", "lr": lr, "damping": 0.0,
         }
     results = {}
     for name, overrides in cases.items():
         run_dir = out / name.replace(" ", "_").replace(",", "").replace("(", "").replace(")", "").replace("=", "")
+        if args.replot:
+            results[name] = {"log": read_log(run_dir), "metrics": {}, "status": "replot"}
+            continue
         shutil.rmtree(run_dir, ignore_errors=True)
         config = resolve_config({"task": args.task, "steps": args.steps, "checkpoint_every": args.steps, **overrides})
         try:
@@ -73,18 +77,24 @@ def main() -> None:
         if not log:
             continue
         style = "-" if name.startswith("preconditioned") else "--"
+        diverged = not all(math.isfinite(v) for v in log["total"]) or len(log["total"]) < args.steps
+        label = name + (" (diverged)" if diverged else "")
         for ax, key in zip(axes, ("total", "position")):
-            ax.plot(log["step"], log[key], style, label=name, lw=1.2)
+            ax.plot(log["step"], log[key], style, label=label, lw=1.2)
     for ax, key in zip(axes, ("total loss", "position loss (m²)")):
         ax.set_yscale("log")
         ax.set_xlabel("step")
         ax.set_ylabel(key)
         ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylim(top=1e8)  # a diverging run would squash the rest
+    axes[1].set_ylim(top=1.0)
     axes[0].legend(fontsize=7)
     fig.suptitle(f"{args.task}: preconditioned vs plain gradient (same loss), {args.steps} steps")
     fig.tight_layout()
     Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.plot, dpi=110)
+    if args.replot:
+        return
 
     print("\n| run | final total loss | final position loss | test position error mean (mm) | limit violations |")
     print("|---|---|---|---|---|")

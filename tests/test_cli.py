@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 BIN = Path(sys.executable).with_name("bandprec")
-TINY = {"task_options": {"knots": 8, "hidden": 8, "test_grid": 2}, "workers": 0, "checkpoint_every": 2}
+TINY = {"task_options": {"knots": 8, "hidden": 8, "test_grid": 2, "reach_time": None}, "workers": 0, "checkpoint_every": 2}
 
 
 def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

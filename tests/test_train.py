@@ -179,3 +179,13 @@ def test_plain_gradient_option_trains_and_differs(tmp_path):
     a = tr.train(_config(steps=2), tmp_path / "a", progress=False)
     b = tr.train(_config(steps=2, precondition=False, lr=1e-9), tmp_path / "b", progress=False)
     assert not torch.equal(a.model.q0, b.model.q0)
+
+
+def test_task_residuals_reach_the_layer(monkeypatch):
+    monkeypatch.setattr(Toy, "residuals", lambda self: [bandprec.TorqueEffort()])
+    config = _config()
+    layer = tr.build_layer(bandprec.load_task("toy"), config)
+    assert layer.names == ["torque"]
+    assert tr.build_layer(Toy(), config).names == ["torque"]
+    monkeypatch.undo()
+    assert tr.build_layer(Toy(), config).names == ["torque", "torque_limit", "velocity_limit"]

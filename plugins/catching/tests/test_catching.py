@@ -187,4 +187,40 @@ def test_short_training_run_and_planner(tmp_path):
     with pytest.raises(ValueError, match="finite"):
         catcher.plan(np.full((1, 3), np.nan), np.zeros((1, 3)))
     metrics = catcher.task.evaluate(catcher.model, catcher.task.test_inputs())
-    assert metrics["throws"] == 32 and metrics["catch_error_mean_mm"] > 0
+    assert metrics["throws"] == 32 and metrics["catch_error_mean_mm"] > 0 and "collisions" in metrics
+
+
+def test_shipped_model_and_catch_command():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    catcher = Catcher.load()  # the model shipped inside the package
+    throws = sample_throws(8, torch.Generator().manual_seed(11)).numpy()
+    plan = catcher.plan(throws[:, :3], throws[:, 3:])
+    assert plan.ok.all() and plan.q.shape == (8, 225, 6)
+    exe = str(Path(sys.executable).with_name("bandprec"))
+    p0, v0 = throws[0, :3], throws[0, 3:]
+    args = [exe, "catch", "--position", *map(str, p0), "--velocity", *map(str, v0)]
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "catch at t = " in proc.stdout and "bat–ball distance" in proc.stdout
+    proc = subprocess.run([exe, "catch", "--position", "1", "0", "-0.5", "--velocity", "0", "0", "-1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "cannot be served" in proc.stdout
+    proc = subprocess.run([exe, "catch", "--position", "1", "0", "--velocity", "0", "0", "-1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+def test_collision_checker_finds_self_and_mount_collisions():
+    from bandprec_catching.collisions import CollisionChecker
+
+    checker = CollisionChecker()
+    names = {n for pair in checker.pairs for n in pair}
+    assert "mount" in names and ("base_link_0", "mount") not in checker.pairs
+    assert not checker.in_collision(np.array(START))
+    assert checker.in_collision(np.array([0.0, -1.57, 3.1, 0.0, 0.0, 0.0]))  # elbow folded onto the upper arm
+    assert checker.in_collision(np.array([0.0, 1.4, 0.5, 0.0, 0.0, 0.0]))  # arm swung down into the mount
+    q = np.stack([np.tile(START, (4, 1)), np.tile([0.0, 1.4, 0.5, 0.0, 0.0, 0.0], (4, 1))])
+    assert checker.check(q, every=2).tolist() == [False, True]

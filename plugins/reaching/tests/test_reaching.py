@@ -31,7 +31,7 @@ def test_samples_are_seeded_and_in_the_box():
 
 
 def test_untrained_model_rests_at_the_learnable_start():
-    task = Reaching(knots=10)
+    task = Reaching(knots=10, reach_time=None)
     model = task.build_model()
     traj = model(task.sample(3, torch.Generator().manual_seed(0)))
     assert traj.q.shape == (3, 10, 6) and traj.q_start.shape == (3, 6)
@@ -55,7 +55,7 @@ def test_loss_terms_and_weights():
 
 
 def test_test_set_and_metrics():
-    task = Reaching(knots=10, test_grid=3)
+    task = Reaching(knots=10, reach_time=None, test_grid=3)
     inputs = task.test_inputs()
     assert inputs.shape == (27, 3)
     metrics = task.evaluate(task.build_model(), inputs)
@@ -66,7 +66,8 @@ def test_test_set_and_metrics():
 
 def test_short_run_reduces_the_loss(tmp_path):
     config = tr.resolve_config(
-        {"task": "reaching", "steps": 40, "workers": 0, "task_options": {"knots": 20, "hidden": 32}}
+        {"task": "reaching", "steps": 60, "lr_schedule": "constant", "damping": 3.0, "workers": 0,
+         "task_options": {"knots": 20, "hidden": 32, "reach_time": None}}
     )
     tr.train(config, tmp_path / "run", progress=False)
     with open(tmp_path / "run" / "log.csv", newline="") as fh:

@@ -37,9 +37,19 @@ def refine(task: Catching, model: nn.Module, throws: torch.Tensor, iterations: i
 
 
 @torch.no_grad()
-def evaluate(task: Catching, model: nn.Module, throws: torch.Tensor, *, chunk: int = 1000, refinements: int = 3) -> dict[str, float]:
-    """The figures of Sec. 5.5 on ``throws`` (e.g. the test grid)."""
+def evaluate(
+    task: Catching, model: nn.Module, throws: torch.Tensor, *, chunk: int = 1000, refinements: int = 3,
+    collision_every: int = 5,
+) -> dict[str, float]:
+    """The figures of Sec. 5.5 on ``throws`` (e.g. the test grid).
+
+    Collisions are checked at every ``collision_every``-th knot and the last (0: not checked).
+    """
+    from .collisions import CollisionChecker
+
     model.eval()
+    checker = CollisionChecker(task.scene) if collision_every else None
+    collisions = []
     layer = DynamicsLayer(task.robot, dt=task.dt)
     weights = task.test_weights()
     loss, torque_ok, velocity_ok, errors = [], [], [], {k: [] for k in range(refinements + 1)}
@@ -54,6 +64,11 @@ def evaluate(task: Catching, model: nn.Module, throws: torch.Tensor, *, chunk: i
         torque_ok.append(tr <= 1.0)
         velocity_ok.append(vr <= 1.0)
         errors[0].append(catch_error(task, traj).numpy())
+        if checker is not None:
+            qn = traj.q.numpy()
+            first = checker.first_collisions(qn, every=collision_every)
+            mount = [any("mount" in pair for pair in checker.colliding_pairs(qn[i, k])) for i, k in enumerate(first) if k >= 0]
+            collisions.append((int((first >= 0).sum()), int(sum(mount))))
         for k in range(1, refinements + 1):
             errors[k].append(catch_error(task, refine(task, model, x, k)).numpy())
     loss, torque_ok, velocity_ok = np.concatenate(loss), np.concatenate(torque_ok), np.concatenate(velocity_ok)
@@ -66,6 +81,10 @@ def evaluate(task: Catching, model: nn.Module, throws: torch.Tensor, *, chunk: i
         "catch_error_mean_mm": float(err[0].mean()),
         "catch_error_p95_mm": float(np.percentile(err[0], 95)),
     }
+    if checker is not None:
+        metrics["collisions"] = float(sum(c[0] for c in collisions))
+        metrics["collisions_with_mount"] = float(sum(c[1] for c in collisions))
+        metrics["collision_check_every_knots"] = float(collision_every)
     for k in range(1, refinements + 1):
         metrics[f"catch_error_refined{k}_mean_mm"] = float(err[k].mean())
         metrics[f"catch_error_refined{k}_p95_mm"] = float(np.percentile(err[k], 95))

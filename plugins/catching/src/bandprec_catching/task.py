@@ -31,7 +31,7 @@ class Catching(Task):
     description = "UR10 catches a thrown ball in a torus bat and keeps it balanced (the paper's Sec. 5)"
     default_options: Mapping[str, Any] = {
         "knots": 225,  # T = 1.8 s
-        "velocity_factor": 0.5,  # c_v of eq. 17 (not given in the paper)
+        "velocity_factor": 0.3,  # c_v of eq. 17 (not given in the paper)
         "weights": {"position": 1000.0, "rotation": 33.0, "shoulder_lift": 100.0},  # Sec. 5.4
         "blend_max": 10.0,  # α_ṗ, α_b grow by blend_step per step while L_p < blend_threshold
         "blend_step": 0.01,
@@ -42,8 +42,12 @@ class Catching(Task):
         "learn_start": True,  # ablation: the start configuration stays at START
         "test_grid": [5, 5, 4, 5, 4, 2],  # points per axis of the 6-D test grid (4000 states)
     }
+    # The paper's schedule (Sec. 5.4: 8000 steps, SGD 5e-4, × 0.9 every 100 steps) with three
+    # changes that it needs here (docs/catching.md; configs/catching_paper.json is the original):
+    # damping 3 (else the first steps diverge), × 0.9 every 1000 steps and 12 000 steps.
     default_train: Mapping[str, Any] = {
-        "steps": 8000, "batch_size": 16, "optimizer": "SGD", "lr": 5e-4, "lr_decay": 0.9, "lr_decay_every": 100,
+        "steps": 12000, "batch_size": 16, "optimizer": "SGD", "lr": 5e-4, "lr_decay": 0.9, "lr_decay_every": 1000,
+        "damping": 3.0,
     }
 
     def __init__(self, **options: Any) -> None:

@@ -64,18 +64,21 @@ class Reaching(Task):
 
     description = "UR10 reaches a sampled target at a given time and stops there (the minimal example)"
     default_options = {
-        "knots": 125,  # T: 1.0 s at 125 Hz
-        "reach_time": None,  # s; the target must be held from here to the end (None: the last knot)
+        "knots": 150,  # T: 1.2 s at 125 Hz
+        "reach_time": None,  # s; the target must be held from here to the end (None: the last knot only)
         "orientation": False,  # also align the tool's z axis with a sampled direction near "down"
-        "hidden": 128,
+        "hidden": 256,
         "activation": "silu",  # silu | tanh | leaky_relu: smooth activations fit the smooth IK map better
         "position_weight": 1.0e4,
-        "dynamics_weights": {"torque": 1.0, "torque_limit": 1.0, "velocity_limit": 5.0},  # α_τ, α_τ*, α_q̇*
+        # α_τ, α_τ*, α_q̇*: the paper's 1, 1, 5 with stronger limit terms (α_p is 10× the paper's)
+        "dynamics_weights": {"torque": 1.0, "torque_limit": 30.0, "velocity_limit": 50.0},
         "orientation_weight": 10.0,
         "frame": "tool0",
         "test_grid": 5,  # test set: test_grid³ targets on a regular grid over the box
     }
-    default_train = {"steps": 3000, "lr": 5e-4, "lr_decay": 0.9, "lr_decay_every": 300, "batch_size": 16}
+    # Plain SGD on the preconditioned gradient; the damping stands in for the task loss's curvature,
+    # which H lacks (docs/benchmarks.md); a cosine decay to 0 settles the last millimetres.
+    default_train = {"steps": 5000, "lr": 3e-3, "lr_schedule": "cosine", "damping": 30.0, "batch_size": 16}
 
     def __init__(self, **options: object) -> None:
         super().__init__(**options)
