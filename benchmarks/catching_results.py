@@ -105,10 +105,14 @@ on adjacent joints left out) at every {int(metrics.get('collision_check_every_kn
 * **Timing.** The paper's ≈ 2 ms is TensorFlow on a notebook CPU; ours is PyTorch on one
   core of this machine, including one refinement (a second network pass).
 * **Collisions.** The paper reports none; its robot's mounting is unknown. Here the arm
-  is checked against a 0.25 × 0.25 m pedestal column under its base, and the learned
-  start configuration keeps the elbow low in front of it (shoulder lift ≈ 0.07 rad,
-  elbow ≈ 1.72 rad), which the paper's self-collision term (a limit on the shoulder-lift
-  angle only) does not prevent. Open: a mount-distance term in the task loss.
+  is checked against a 0.25 × 0.25 m pedestal column under its base. The paper's
+  self-collision term (a limit on the shoulder-lift angle only) does not keep the
+  forearm off it: a model trained without our extra `mount_clearance` term (forearm and
+  wrist frames kept out of a 0.3 m cylinder around the pedestal below base height + 0.1 m,
+  weight 300) collided in 29 858 of these 50 000 trajectories, all with the pedestal.
+* **Velocity limit.** About 2 % of the grid's trajectories exceed a velocity limit (by
+  up to ≈ 10 %): the grid's corners are the hardest throws, and the soft limit term
+  (α_q̇* = 5, penalty from 90 %) trades them against the catch. Open.
 * **Ablations** (t_catch = t_base; start configuration fixed) need two more full training
   runs each and have not been run yet: train them with
   `bandprec train catching --config` and `task_options` `{{"fixed_catch_time": true}}` or

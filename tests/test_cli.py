@@ -30,6 +30,16 @@ def one_line_error(proc: subprocess.CompletedProcess, pattern: str) -> None:
     assert re.search(pattern, lines[0]), lines[0]
 
 
+def start_until_checkpoint(cmd: list[str], out: Path) -> subprocess.Popen:
+    """Start a training command and return once it has written its first checkpoint."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (out / "checkpoint.pt").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    assert (out / "checkpoint.pt").exists(), "no checkpoint within 60 s"
+    return proc
+
+
 @pytest.fixture
 def tiny_config(tmp_path):
     path = tmp_path / "tiny.json"
@@ -64,10 +74,7 @@ def test_train_eval_round_trip(tmp_path, tiny_config):
 def test_kill_and_resume(tmp_path, tiny_config):
     out = tmp_path / "run"
     cmd = [str(BIN), "train", "reaching", "--steps", "400", "--config", str(tiny_config), "--out", str(out), "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 60
-    while not (out / "checkpoint.pt").exists() and time.time() < deadline:
-        time.sleep(0.05)
+    proc = start_until_checkpoint(cmd, out)
     time.sleep(0.3)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
@@ -87,10 +94,7 @@ def test_kill_and_resume(tmp_path, tiny_config):
 def test_ctrl_c_checkpoints_and_tells_how_to_resume(tmp_path, tiny_config):
     out = tmp_path / "run"
     cmd = [str(BIN), "train", "reaching", "--steps", "100000", "--config", str(tiny_config), "--out", str(out), "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 60
-    while not (out / "checkpoint.pt").exists() and time.time() < deadline:
-        time.sleep(0.05)
+    proc = start_until_checkpoint(cmd, out)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr

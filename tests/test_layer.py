@@ -20,6 +20,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
+from _trajectories import make_trajectory
 from bandprec.residuals import ResidualContext, TorqueEffort
 from bandprec.robots import ur10, ur10_urdf
 
@@ -180,19 +181,6 @@ def weighted_loss(q, q_start, weights, jerk=False) -> float:
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
-
-
-def make_trajectory(rng, T, fast):
-    q0 = rng.uniform(-np.pi, np.pi, D)
-    if fast:
-        v = rng.uniform(-1.3, 1.3, D) * VEL_MAX
-        acc = rng.normal(0.0, 150.0, (T, D))
-    else:
-        v = rng.uniform(-0.01, 0.01, D) * VEL_MAX
-        acc = rng.normal(0.0, 0.5, (T, D))
-    q_start = np.stack([q0 - v * DT, q0])
-    q = q0 + np.cumsum(DT * (v + DT * np.cumsum(acc, axis=0)), axis=0)
-    return q, q_start
 
 
 def central_fd(fun, x, h=1e-6):

@@ -17,6 +17,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
+from _trajectories import make_trajectory
 from bandprec.residuals import ResidualContext, RowScaled, TorqueEffort, TorqueLimit, VelocityLimit
 from bandprec.robots import ur10, ur10_urdf
 
@@ -93,25 +94,6 @@ def kink_margin(q: np.ndarray, q_start: np.ndarray) -> float:
     tau = ref_torque(q, q_start)
     _, v, _ = ref_states(q, q_start)
     return float(min(np.min(np.abs(np.abs(tau) / TAU_MAX - C_TAU)), np.min(np.abs(np.abs(v) / VEL_MAX - C_VEL))))
-
-
-def make_trajectory(rng: np.random.Generator, T: int, fast: bool) -> tuple[np.ndarray, np.ndarray]:
-    """q [T, D] and q_start [2, D]: a random motion, fast (limits active) or slow (inactive)."""
-    q0 = rng.uniform(-np.pi, np.pi, D)
-    if fast:
-        v = rng.uniform(-1.3, 1.3, D) * VEL_MAX
-        acc = rng.normal(0.0, 150.0, (T, D))
-    else:
-        v = rng.uniform(-0.01, 0.01, D) * VEL_MAX
-        acc = rng.normal(0.0, 0.5, (T, D))
-    q_start = np.stack([q0 - v * DT, q0])
-    q = np.empty((T, D))
-    prev = q0
-    for t in range(T):
-        v = v + acc[t] * DT
-        prev = prev + v * DT
-        q[t] = prev
-    return q, q_start
 
 
 def limits_state(q: np.ndarray, q_start: np.ndarray) -> tuple[bool, bool]:

@@ -224,3 +224,21 @@ def test_collision_checker_finds_self_and_mount_collisions():
     assert checker.in_collision(np.array([0.0, 1.4, 0.5, 0.0, 0.0, 0.0]))  # arm swung down into the mount
     q = np.stack([np.tile(START, (4, 1)), np.tile([0.0, 1.4, 0.5, 0.0, 0.0, 0.0], (4, 1))])
     assert checker.check(q, every=2).tolist() == [False, True]
+
+
+def test_mount_clearance_penalises_frames_near_the_pedestal_only():
+    task = Catching(knots=4)
+    kin = task.kinematics
+    frames = [kin.frame_id("wrist_1_link")]
+    base = task.scene.base_position
+    low_folded = torch.tensor([0.0, 1.4, 0.5, 0.0, 0.0, 0.0], dtype=torch.float64)  # arm swung down by the pedestal
+    far = torch.tensor(START, dtype=torch.float64)
+    for q, expect_positive in ((low_folded, True), (far, False)):
+        traj = q.expand(1, 4, 6).clone().requires_grad_()
+        value = L.mount_clearance(kin, frames, traj, base, 0.3, 0.1)
+        p = kin.position(q, frames[0])
+        rho = float(torch.hypot(p[0] - base[0], p[1] - base[1]))
+        assert (value.item() > 0) == expect_positive == (rho < 0.3 and float(p[2]) < base[2] + 0.1)
+        if expect_positive:
+            value.backward()
+            assert traj.grad.abs().sum() > 0

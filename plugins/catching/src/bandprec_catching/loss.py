@@ -8,7 +8,7 @@ from bandprec import Kinematics
 
 from .ball import GRAVITY
 
-__all__ = ["at_time", "balance", "catch_terms", "shoulder_lift"]
+__all__ = ["at_time", "balance", "catch_terms", "mount_clearance", "shoulder_lift"]
 
 
 def at_time(q: torch.Tensor, q_start: torch.Tensor, t: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -72,3 +72,18 @@ def shoulder_lift(q: torch.Tensor, low: float, high: float) -> torch.Tensor:
     """The footnote's self-collision term: Σ_t of the squared excess of the shoulder-lift angle over [low, high]."""
     angle = q[..., 1]
     return (torch.relu(angle - high) + torch.relu(low - angle)).square().sum(-1)
+
+
+def mount_clearance(
+    kin: Kinematics, frames: list[int], q: torch.Tensor, base: tuple[float, float, float], radius: float, height: float
+) -> torch.Tensor:
+    """Σ over knots and ``frames`` of the squared depth by which a frame enters the space around the mount,
+    ``[B]``: closer than ``radius`` to the vertical axis through the base and lower than ``height`` above it."""
+    total = torch.zeros(q.shape[0], dtype=q.dtype)
+    bx, by, bz = base
+    for frame in frames:
+        p = kin.position(q, frame)
+        rho = torch.sqrt((p[..., 0] - bx) ** 2 + (p[..., 1] - by) ** 2 + 1e-12)
+        inside = torch.relu(radius - rho) * torch.relu(bz + height - p[..., 2])
+        total = total + inside.square().sum(-1)
+    return total

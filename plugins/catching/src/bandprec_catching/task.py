@@ -32,12 +32,14 @@ class Catching(Task):
     default_options: Mapping[str, Any] = {
         "knots": 225,  # T = 1.8 s
         "velocity_factor": 0.3,  # c_v of eq. 17 (not given in the paper)
-        "weights": {"position": 1000.0, "rotation": 33.0, "shoulder_lift": 100.0},  # Sec. 5.4
+        "weights": {"position": 1000.0, "rotation": 33.0, "shoulder_lift": 100.0, "mount_clearance": 300.0},
         "blend_max": 10.0,  # α_ṗ, α_b grow by blend_step per step while L_p < blend_threshold
         "blend_step": 0.01,
         "blend_threshold": 0.002,
         "balance_fraction": 0.9,  # c_b of eq. 23
         "shoulder_lift_range": [-3.0, 0.3],  # rad, the footnote's self-collision limit
+        # keep the forearm and wrists out of a cylinder around the pedestal (not in the paper)
+        "mount_clearance": {"radius": 0.3, "height": 0.1, "frames": ["forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link"]},
         "fixed_catch_time": False,  # ablation: t_catch = t_base
         "learn_start": True,  # ablation: the start configuration stays at START
         "test_grid": [5, 5, 4, 5, 4, 2],  # points per axis of the 6-D test grid (4000 states)
@@ -88,6 +90,11 @@ class Catching(Task):
         )
         low, high = self.options["shoulder_lift_range"]
         terms["shoulder_lift"] = loss.shoulder_lift(q_out, float(low), float(high))
+        clear = self.options["mount_clearance"]
+        terms["mount_clearance"] = loss.mount_clearance(
+            self.kinematics, [self.kinematics.frame_id(f) for f in clear["frames"]], q_out,
+            self.scene.base_position, float(clear["radius"]), float(clear["height"]),
+        )
         return terms
 
     def weights(self, step: int) -> dict[str, float]:
