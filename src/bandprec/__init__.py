@@ -5,6 +5,15 @@ of the trajectory; its backward multiplies the whole gradient by the inverse of 
 banded Gauss–Newton matrix of the dynamic loss (Hasselbring, Frese, Röfer, Sec. 4).
 """
 
+import os as _os
+import sys as _sys
+
+# Idle OpenMP threads (PyTorch's, Pinocchio's) otherwise spin for milliseconds after each
+# parallel region and steal the core that the layer's worker process needs. OpenMP reads
+# this once, when torch or pinocchio is first imported: so only then, and only unless set.
+if "torch" not in _sys.modules and "pinocchio" not in _sys.modules:
+    _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 from . import band, dynamics, metrics, robots, stencil, tasks, workers
 from .band import NotPositiveDefiniteError
 from .kinematics import Kinematics

@@ -7,19 +7,14 @@ entry point is a function ``add(subparsers)`` that adds a parser whose defaults 
 
 from __future__ import annotations
 
+import argparse
+import importlib.metadata
+import json
 import os
-
-# Idle OpenMP threads (PyTorch's, Pinocchio's) otherwise spin for milliseconds on the core
-# that the layer's worker process needs; set before torch is imported, unless the user did.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import argparse  # noqa: E402
-import importlib.metadata  # noqa: E402
-import json  # noqa: E402
-import sys  # noqa: E402
-import warnings  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
-from pathlib import Path  # noqa: E402
+import sys
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
 
 __all__ = ["main"]
 
