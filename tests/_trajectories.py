@@ -1,4 +1,8 @@
-"""Random UR10 test motions shared by the residual and layer tests (independent of bandprec's code)."""
+"""The paper's UR10 numbers and random test motions, shared by the residual and layer tests.
+
+The numbers (Sec. 5.1) are typed in again rather than imported from bandprec, so that the
+tests' references are independent of the code they check.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,10 @@ import numpy as np
 
 DT = 0.008
 D = 6
-VEL_MAX = np.deg2rad([120.0, 120.0, 180.0, 180.0, 180.0, 180.0])  # the paper's q̇* (Sec. 5.1)
+TAU_MAX = np.array([330.0, 330.0, 150.0, 56.0, 56.0, 56.0])
+VEL_MAX = np.deg2rad([120.0, 120.0, 180.0, 180.0, 180.0, 180.0])
+ARMATURE = np.array([7.0, 7.0, 2.0, 0.62, 0.62, 0.62])
+NAMES = ("torque", "torque_limit", "velocity_limit")
 
 
 def make_trajectory(rng: np.random.Generator, T: int, fast: bool) -> tuple[np.ndarray, np.ndarray]:

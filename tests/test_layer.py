@@ -20,17 +20,11 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
-from _trajectories import make_trajectory
+from _trajectories import ARMATURE, D, DT, NAMES, TAU_MAX, VEL_MAX, make_trajectory
 from bandprec.residuals import ResidualContext, TorqueEffort
 from bandprec.robots import ur10, ur10_urdf
 
-DT = 0.008
-D = 6
 C = 0.9
-TAU_MAX = np.array([330.0, 330.0, 150.0, 56.0, 56.0, 56.0])
-VEL_MAX = np.deg2rad([120.0, 120.0, 180.0, 180.0, 180.0, 180.0])
-ARMATURE = np.array([7.0, 7.0, 2.0, 0.62, 0.62, 0.62])
-NAMES = ("torque", "torque_limit", "velocity_limit")
 JERK_SCALE = 1e-4
 SETTINGS = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 DENSE_TOL = 1e-7

@@ -17,19 +17,12 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
-from _trajectories import make_trajectory
+from _trajectories import ARMATURE, D, DT, NAMES, TAU_MAX, VEL_MAX, make_trajectory
 from bandprec.residuals import ResidualContext, RowScaled, TorqueEffort, TorqueLimit, VelocityLimit
 from bandprec.robots import ur10, ur10_urdf
 
-DT = 0.008
-D = 6
 C_TAU = 0.9
 C_VEL = 0.9
-# The paper's numbers (Sec. 5.1), typed in again rather than imported.
-TAU_MAX = np.array([330.0, 330.0, 150.0, 56.0, 56.0, 56.0])
-VEL_MAX = np.deg2rad([120.0, 120.0, 180.0, 180.0, 180.0, 180.0])
-ARMATURE = np.array([7.0, 7.0, 2.0, 0.62, 0.62, 0.62])
-NAMES = ("torque", "torque_limit", "velocity_limit")
 SETTINGS = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 
 
