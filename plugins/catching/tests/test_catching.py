@@ -45,6 +45,14 @@ def test_sampled_throws_trace_back_to_the_target_box():
         assert (p1[:, k] >= lo - 1e-12).all() and (p1[:, k] <= hi + 1e-12).all()
     for k, (lo, hi) in enumerate(TARGET_VELOCITY_BOX):
         assert (v1[:, k] >= lo - 1e-12).all() and (v1[:, k] <= hi + 1e-12).all()
+    wide = sample_throws(4096, torch.Generator().manual_seed(0), margin=0.1)
+    p1, v1 = flight(wide[:, :3], wide[:, 3:], torch.ones(4096, dtype=torch.float64))
+    for k, (lo, hi) in enumerate(TARGET_POSITION_BOX + TARGET_VELOCITY_BOX):
+        x, pad = torch.cat([p1, v1], 1)[:, k], 0.1 * (hi - lo)
+        assert (x >= lo - pad - 1e-12).all() and (x <= hi + pad + 1e-12).all()
+        assert (x < lo).any() and (x > hi).any()
+    with pytest.raises(ValueError, match="margin"):
+        sample_throws(4, torch.Generator(), margin=0.9)
 
 
 def test_scene_frames_and_eq19():

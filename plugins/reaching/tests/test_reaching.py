@@ -18,12 +18,19 @@ def test_registered_through_entry_point():
 
 
 def test_samples_are_seeded_and_in_the_box():
-    task = Reaching()
+    task = Reaching(sample_margin=0.0)
     a = task.sample(64, torch.Generator().manual_seed(3))
     b = task.sample(64, torch.Generator().manual_seed(3))
     assert torch.equal(a, b) and a.shape == (64, 3) and a.dtype == torch.float64
     for k, (lo, hi) in enumerate(BOX):
         assert (a[:, k] >= lo).all() and (a[:, k] <= hi).all()
+    wide = Reaching(sample_margin=0.1).sample(4096, torch.Generator().manual_seed(3))
+    for k, (lo, hi) in enumerate(BOX):
+        pad = 0.1 * (hi - lo)
+        assert (wide[:, k] >= lo - pad).all() and (wide[:, k] <= hi + pad).all()
+        assert (wide[:, k] < lo).any() and (wide[:, k] > hi).any()  # the margin is sampled
+    with pytest.raises(ValueError, match="sample_margin"):
+        Reaching(sample_margin=-0.1)
     o = Reaching(orientation=True).sample(64, torch.Generator().manual_seed(3))
     assert o.shape == (64, 6)
     torch.testing.assert_close(o[:, 3:].norm(dim=1), torch.ones(64, dtype=torch.float64))

@@ -47,10 +47,16 @@ def base_time(p0: torch.Tensor, v0: torch.Tensor) -> tuple[torch.Tensor, torch.T
     return torch.where(ok, t, torch.zeros_like(t)), ok
 
 
-def sample_throws(batch: int, generator: torch.Generator) -> torch.Tensor:
-    """Initial ball states ``[B, 6]`` (p0, v0): a target state uniform in the boxes, traced back 1 s."""
+def sample_throws(batch: int, generator: torch.Generator, margin: float = 0.0) -> torch.Tensor:
+    """Initial ball states ``[B, 6]`` (p0, v0): a target state uniform in the boxes, traced back 1 s.
+
+    ``margin`` widens each box by that fraction of its size on every side.
+    """
+    if not 0.0 <= margin <= 0.5:
+        raise ValueError(f"margin must be a fraction of the box size in [0, 0.5], got {margin!r}")
     lo = torch.tensor([b[0] for b in TARGET_POSITION_BOX + TARGET_VELOCITY_BOX], dtype=torch.float64)
     hi = torch.tensor([b[1] for b in TARGET_POSITION_BOX + TARGET_VELOCITY_BOX], dtype=torch.float64)
+    lo, hi = lo - margin * (hi - lo), hi + margin * (hi - lo)
     target = lo + torch.rand(batch, 6, generator=generator, dtype=torch.float64) * (hi - lo)
     back = torch.full((batch,), -TRACE_BACK, dtype=torch.float64)
     p0, v0 = flight(target[:, :3], target[:, 3:], back)

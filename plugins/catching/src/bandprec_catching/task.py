@@ -43,6 +43,8 @@ class Catching(Task):
         "fixed_catch_time": False,  # ablation: t_catch = t_base
         "learn_start": True,  # ablation: the start configuration stays at START
         "test_grid": [5, 5, 4, 5, 4, 2],  # points per axis of the 6-D test grid (4000 states)
+        # widen the training boxes by this fraction of their size on every side (the grid's faces then lie inside)
+        "sample_margin": 0.0,
     }
     # The paper's schedule (Sec. 5.4: 8000 steps, SGD 5e-4, × 0.9 every 100 steps) with three
     # changes that it needs here (docs/catching.md; configs/catching_paper.json is the original):
@@ -70,7 +72,7 @@ class Catching(Task):
         return 0.008
 
     def sample(self, batch: int, generator: torch.Generator) -> torch.Tensor:
-        return sample_throws(batch, generator)
+        return sample_throws(batch, generator, float(self.options["sample_margin"]))
 
     def build_model(self) -> nn.Module:
         return CatchingModel(

@@ -75,6 +75,9 @@ class Reaching(Task):
         "orientation_weight": 10.0,
         "frame": "tool0",
         "test_grid": 5,  # test set: test_grid³ targets on a regular grid over the box
+        # training targets come from the box widened by this fraction of its size on every side, so that
+        # the test grid's faces and corners (98 of its 125 targets) lie inside the training distribution
+        "sample_margin": 0.1,
     }
     # Plain SGD on the preconditioned gradient; the damping stands in for the task loss's curvature,
     # which H lacks (docs/benchmarks.md); a cosine decay to 0 settles the last millimetres.
@@ -92,6 +95,11 @@ class Reaching(Task):
             raise ValueError(f"reach_time must lie within the trajectory (0, {self.knots * self.dt:g}] s")
         self.low = torch.tensor([b[0] for b in BOX], dtype=torch.float64)
         self.high = torch.tensor([b[1] for b in BOX], dtype=torch.float64)
+        margin = float(self.options["sample_margin"])
+        if not 0.0 <= margin <= 0.5:
+            raise ValueError(f"sample_margin must be a fraction of the box size in [0, 0.5], got {margin!r}")
+        self.sample_low = self.low - margin * (self.high - self.low)
+        self.sample_high = self.high + margin * (self.high - self.low)
 
     @property
     def robot(self) -> bandprec.Robot:
@@ -115,7 +123,7 @@ class Reaching(Task):
 
     def sample(self, batch: int, generator: torch.Generator) -> torch.Tensor:
         u = torch.rand(batch, 3, generator=generator, dtype=torch.float64)
-        target = self.low + u * (self.high - self.low)
+        target = self.sample_low + u * (self.sample_high - self.sample_low)
         if not self.options["orientation"]:
             return target
         return torch.cat([target, self._directions(torch.rand(batch, 2, generator=generator, dtype=torch.float64))], 1)
