@@ -53,7 +53,7 @@ def test_tasks_lists_reaching():
     assert any(line.startswith("reaching ") for line in proc.stdout.splitlines())
 
 
-@pytest.mark.parametrize("sub", [[], ["tasks"], ["train"], ["eval"]])
+@pytest.mark.parametrize("sub", [[], ["tasks"], ["train"], ["eval"], ["plot"]])
 def test_help(sub):
     proc = run(*sub, "--help")
     assert proc.returncode == 0 and "usage: bandprec" in proc.stdout
@@ -69,6 +69,11 @@ def test_train_eval_round_trip(tmp_path, tiny_config):
     assert "position_error_mean_mm" in proc.stdout
     metrics = json.loads((out / "eval.json").read_text())
     assert metrics["test_targets"] == 8.0 and metrics["position_error_mean_mm"] > 0
+    proc = run("plot", str(out))
+    assert proc.returncode == 0, proc.stderr
+    png = out / "training.png"
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    one_line_error(run("plot", str(tmp_path / "nowhere")), "no training log")
 
 
 def test_kill_and_resume(tmp_path, tiny_config):

@@ -107,12 +107,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir", help="run directory written by bandprec train")
     p.set_defaults(func=_cmd_eval)
 
+    p = sub.add_parser(
+        "plot", help="draw a run's training curves",
+        description="Draw the loss terms, the loss weights and the learning rate over the steps from a run's log.csv.",
+    )
+    p.add_argument("run_dir", help="run directory written by bandprec train")
+    p.add_argument("--out", help="PNG file (default: RUN_DIR/training.png)")
+    p.set_defaults(func=_cmd_plot)
+
     for ep in importlib.metadata.entry_points(group=COMMANDS_GROUP):
         try:
             ep.load()(sub)
         except Exception as exc:  # a broken plugin must not take the command down
             warnings.warn(f"bandprec: command plugin {ep.name!r} ({ep.value}) failed to load: {exc!r}", stacklevel=2)
     return parser
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from .plots import plot_run
+
+    print(f"written {plot_run(args.run_dir, args.out)}")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -127,7 +142,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:
         if args.traceback:
             raise
-        expected = isinstance(exc, (CommandError, ValueError, FileNotFoundError, OSError, FloatingPointError))
+        expected = isinstance(exc, (CommandError, ValueError, OSError, FloatingPointError, ImportError))
         kind = "error" if expected else f"internal error ({type(exc).__name__}; rerun with --traceback)"
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"bandprec: {kind}: {message}", file=sys.stderr)

@@ -3,6 +3,7 @@
 from .ball import base_time, flight, sample_throws
 from .networks import CatchingModel, CatchTimeNet, TrajectoryNet
 from .scene import BALL_FRAME, SceneConfig, robot, scene
+from .simulation import ContactConfig, SimulationResult, simulate
 from .task import START, Catching
 
 __all__ = [
@@ -11,11 +12,14 @@ __all__ = [
     "CatchTimeNet",
     "Catching",
     "CatchingModel",
+    "ContactConfig",
     "SceneConfig",
+    "SimulationResult",
     "TrajectoryNet",
     "base_time",
     "flight",
     "robot",
     "sample_throws",
     "scene",
+    "simulate",
 ]

@@ -1,4 +1,4 @@
-"""``bandprec catch``: plan one catch with a trained model and print a summary (a plugin subcommand)."""
+"""``bandprec catch`` and ``bandprec simulate``: plan catches with a trained model (plugin subcommands)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import argparse
 
 import numpy as np
 
-__all__ = ["add"]
+__all__ = ["add", "add_simulate"]
 
 
 def add(subparsers: argparse._SubParsersAction) -> None:
@@ -18,7 +18,82 @@ def add(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--velocity", type=float, nargs=3, required=True, metavar=("VX", "VY", "VZ"), help="ball velocity at t = 0 (m/s)")
     p.add_argument("--model", help="model file or run directory (default: the shipped model)")
     p.add_argument("--no-refine", action="store_true", help="skip the a-posteriori refinement (Sec. 5.5)")
+    p.add_argument("--plot", metavar="DIR", help="simulate the catch and write catch.png, joints.png and catch.gif to DIR")
+    _contact_arguments(p)
     p.set_defaults(func=_run)
+
+
+def _contact_arguments(p: argparse.ArgumentParser) -> None:
+    from .simulation import ContactConfig
+
+    d = ContactConfig()
+    p.add_argument("--restitution", type=float, default=d.restitution, help=f"ball–bat restitution (default {d.restitution})")
+    p.add_argument("--friction", type=float, default=d.friction, help=f"sliding friction (default {d.friction})")
+
+
+def _contact(args: argparse.Namespace):
+    from .simulation import ContactConfig
+
+    return ContactConfig(restitution=args.restitution, friction=args.friction)
+
+
+def add_simulate(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``simulate`` to the ``bandprec`` command (entry point of the group ``bandprec.commands``)."""
+    p = subparsers.add_parser(
+        "simulate", help="physics-check catches in MuJoCo",
+        description="Plan catches for random throws from the training distribution (or the test grid) and "
+        "simulate the ball–bat contact in MuJoCo; prints the success rate.",
+    )
+    p.add_argument("model", nargs="?", help="model file or run directory (default: the shipped model)")
+    p.add_argument("--throws", type=int, default=1000, help="number of throws (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random throws (default 0)")
+    p.add_argument("--grid", action="store_true", help="every k-th state of the task's test grid instead of random throws")
+    p.add_argument("--no-refine", action="store_true", help="skip the a-posteriori refinement (Sec. 5.5)")
+    p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    _contact_arguments(p)
+    p.set_defaults(func=_simulate)
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+
+    from .ball import sample_throws
+    from .planner import Catcher
+    from .simulation import simulate
+
+    if args.throws < 1:
+        raise ValueError(f"--throws must be a positive number, got {args.throws}")
+    contact = _contact(args)
+    catcher = Catcher.load(args.model)
+    if args.grid:
+        grid = catcher.task.test_inputs()
+        throws = grid[:: max(1, len(grid) // args.throws)][: args.throws]
+    else:
+        throws = sample_throws(args.throws, torch.Generator().manual_seed(args.seed))
+    throws = throws.numpy()
+    plan = catcher.plan(throws[:, :3], throws[:, 3:], refine=not args.no_refine)
+    result = simulate(plan, contact)
+    counts = result.counts()
+    touched = result.touched
+    summary = {
+        "throws": len(throws), **counts, "success_rate": result.success_rate,
+        "impact_speed_mean": float(result.impact_speed[touched].mean()) if touched.any() else 0.0,
+        "impact_normal_speed_mean": float(result.impact_normal_speed[touched].mean()) if touched.any() else 0.0,
+    }
+    source = "test-grid states" if args.grid else f"random throws (seed {args.seed})"
+    print(f"{len(throws)} {source}, refinement {'off' if args.no_refine else 'on'}, "
+          f"restitution {contact.restitution}, friction {contact.friction}")
+    print(f"caught {100 * result.success_rate:.1f} % of {result.served} served throws")
+    for verdict, n in counts.items():
+        print(f"  {verdict:12s} {n}")
+    print(f"impact speed relative to the bat: mean {summary['impact_speed_mean']:.2f} m/s "
+          f"(normal component {summary['impact_normal_speed_mean']:.2f} m/s)")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(summary, fh, indent=2)
+    return 0
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -45,4 +120,17 @@ def _run(args: argparse.Namespace) -> int:
     print(f"bat–ball distance at the catch: {error:.1f} mm")
     print(f"peak torque {100 * torque[0]:.0f} % and peak velocity {100 * velocity[0]:.0f} % of the limits")
     print(f"trajectory: {plan.q.shape[1]} knots at {1 / plan.dt:.0f} Hz from start {np.round(plan.q_start, 3).tolist()} rad")
+    if args.plot:
+        from .pictures import save_pictures
+        from .simulation import simulate
+
+        result = simulate(plan, _contact(args), record=True)
+        recording = result.recordings[0] if result.recordings else None
+        if result.touched[0]:
+            print(f"simulated: {result.verdict[0]} (first contact at {result.first_contact[0]:.3f} s, "
+                  f"impact {result.impact_speed[0]:.2f} m/s relative to the bat)")
+        else:
+            print(f"simulated: {result.verdict[0]}")
+        for path in save_pictures(plan, 0, recording, args.plot):
+            print(f"written {path}")
     return 0

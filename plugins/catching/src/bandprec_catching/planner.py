@@ -34,6 +34,8 @@ class Plan:
     p_catch: np.ndarray  #: [N, 3] ball position at t_catch
     v_catch: np.ndarray  #: [N, 3] ball velocity at t_catch
     ok: np.ndarray  #: [N] bool: false for throws the model cannot serve (their q rests at q_start)
+    p0: np.ndarray  #: [N, 3] the throws as given: initial ball position at t = 0
+    v0: np.ndarray  #: [N, 3] initial ball velocity at t = 0
     dt: float = 0.008
 
 
@@ -95,6 +97,8 @@ class Catcher:
             p_catch=torch.where(ok[:, None], traj.extras["p_catch"], 0.0).numpy().copy(),
             v_catch=torch.where(ok[:, None], traj.extras["v_catch"], 0.0).numpy().copy(),
             ok=ok.numpy().copy(),
+            p0=p0.copy(),
+            v0=v0.copy(),
             dt=self.task.dt,
         )
 
