@@ -186,12 +186,16 @@ def test_short_training_run_and_planner(tmp_path):
     v0 = np.concatenate([throws[:, 3:], [[0.0, 0.0, -1.0], [0.0, 0.0, 0.0]]])
     plan = catcher.plan(p0, v0)
     assert plan.q.shape == (6, 20, 6) and plan.q_start.shape == (6,)
+    np.testing.assert_array_equal(plan.p0, p0)
+    np.testing.assert_array_equal(plan.v0, v0)
     assert plan.ok.tolist() == [True] * 4 + [False, False]  # never reaches z = 0; far outside the box
     for arr in (plan.q, plan.t_catch, plan.p_catch, plan.v_catch):
         assert np.isfinite(arr).all()
     assert (plan.t_catch[:4] > 0.5).all() and (plan.t_catch[4:] == 0).all()
     with pytest.raises(ValueError, match=r"\[N, 3\]"):
         catcher.plan(np.zeros((2, 2)), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="N ≥ 1"):
+        catcher.plan(np.zeros((0, 3)), np.zeros((0, 3)))
     with pytest.raises(ValueError, match="finite"):
         catcher.plan(np.full((1, 3), np.nan), np.zeros((1, 3)))
     metrics = catcher.task.evaluate(catcher.model, catcher.task.test_inputs())

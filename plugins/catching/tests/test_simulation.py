@@ -110,6 +110,12 @@ def test_throws_that_cannot_be_served_are_not_simulated(shipped_plan):
     assert sum(result.counts().values()) == 3
 
 
+def test_parallel_simulation_equals_the_serial_one(shipped_plan):
+    serial, parallel = sim_.simulate(shipped_plan), sim_.simulate(shipped_plan, workers=2)
+    for f in ("verdict", "touched", "first_contact", "impact_speed", "impact_normal_speed", "final_offset"):
+        np.testing.assert_array_equal(getattr(serial, f), getattr(parallel, f))
+
+
 def test_bad_contact_settings_are_refused():
     with pytest.raises(ValueError, match="restitution"):
         sim_.ContactConfig(restitution=1.2)

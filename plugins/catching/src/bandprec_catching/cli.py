@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 import numpy as np
 
@@ -50,6 +51,7 @@ def add_simulate(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--grid", action="store_true", help="every k-th state of the task's test grid instead of random throws")
     p.add_argument("--no-refine", action="store_true", help="skip the a-posteriori refinement (Sec. 5.5)")
     p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="processes (default: the cores, at most 4)")
     _contact_arguments(p)
     p.set_defaults(func=_simulate)
 
@@ -74,7 +76,7 @@ def _simulate(args: argparse.Namespace) -> int:
         throws = sample_throws(args.throws, torch.Generator().manual_seed(args.seed))
     throws = throws.numpy()
     plan = catcher.plan(throws[:, :3], throws[:, 3:], refine=not args.no_refine)
-    result = simulate(plan, contact)
+    result = simulate(plan, contact, workers=args.workers)
     counts = result.counts()
     touched = result.touched
     summary = {

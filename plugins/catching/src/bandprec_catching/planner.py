@@ -80,8 +80,8 @@ class Catcher:
         """Plan catches for ``[N, 3]`` initial ball positions and velocities (at t = 0)."""
         p0 = np.atleast_2d(np.asarray(p0, dtype=np.float64))
         v0 = np.atleast_2d(np.asarray(v0, dtype=np.float64))
-        if p0.ndim != 2 or p0.shape[1] != 3 or p0.shape != v0.shape:
-            raise ValueError(f"p0 and v0 must both be [N, 3] arrays, got {p0.shape} and {v0.shape}")
+        if p0.ndim != 2 or p0.shape[1] != 3 or p0.shape != v0.shape or len(p0) == 0:
+            raise ValueError(f"p0 and v0 must both be [N, 3] arrays with N ≥ 1, got {p0.shape} and {v0.shape}")
         if not (np.isfinite(p0).all() and np.isfinite(v0).all()):
             raise ValueError("p0 and v0 must be finite")
         throws = torch.from_numpy(np.concatenate([p0, v0], axis=1))

@@ -24,6 +24,7 @@ calibrated so that a straight drop onto the bat rebounds with the set restitutio
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -331,23 +332,64 @@ def simulate(
     contact: ContactConfig = ContactConfig(),
     scene_config: SceneConfig = SceneConfig(),
     record: bool = False,
+    workers: int = 0,
 ) -> SimulationResult:
-    """Simulate every throw of a :class:`~bandprec_catching.planner.Plan` (its ``p0``, ``v0``, ``q``)."""
-    sim = Simulator(scene_config, contact)
+    """Simulate every throw of a :class:`~bandprec_catching.planner.Plan` (its ``p0``, ``v0``, ``q``).
+
+    ``workers`` > 1 splits the throws over that many processes (same results, in the Plan's order).
+    """
     n = len(plan.q)
+    if workers > 1 and n > 1:
+        return _simulate_in_parallel(plan, contact, scene_config, record, workers)
+    sim = Simulator(scene_config, contact)
     verdict = np.full(n, NOT_SERVED, dtype=object)
     touched = np.zeros(n, dtype=bool)
     first, speed, normal, offset = (np.zeros(n) for _ in range(4))
-    recordings = []
+    recordings: list[Recording | None] = []
     for i in range(n):
-        if not plan.ok[i]:
-            continue
-        out = simulate_one(sim, plan.q[i], plan.q_start, plan.dt, plan.p0[i], plan.v0[i], record)
-        verdict[i], touched[i] = out.verdict, out.verdict != MISSED
-        first[i], speed[i], normal[i], offset[i] = out.first_contact, out.impact_speed, out.impact_normal_speed, out.final_offset
+        out = simulate_one(sim, plan.q[i], plan.q_start, plan.dt, plan.p0[i], plan.v0[i], record) if plan.ok[i] else None
+        if out is not None:
+            verdict[i], touched[i] = out.verdict, out.verdict != MISSED
+            first[i], speed[i], normal[i], offset[i] = out.first_contact, out.impact_speed, out.impact_normal_speed, out.final_offset
         if record:
-            recordings.append(out.recording)
+            recordings.append(out.recording if out is not None else None)
     return SimulationResult(verdict.astype(str), touched, first, speed, normal, offset, recordings)
+
+
+def _subset(plan: Plan, index: np.ndarray) -> Plan:
+    return dataclasses.replace(
+        plan, q=plan.q[index], t_catch=plan.t_catch[index], p_catch=plan.p_catch[index],
+        v_catch=plan.v_catch[index], ok=plan.ok[index], p0=plan.p0[index], v0=plan.v0[index],
+    )
+
+
+def _simulate_in_parallel(
+    plan: Plan, contact: ContactConfig, scene_config: SceneConfig, record: bool, workers: int
+) -> SimulationResult:
+    """Contiguous shares of the throws in ``workers - 1`` helper processes and this one."""
+    from bandprec.workers import BatchWorkers
+
+    pool = BatchWorkers(_simulate_job, workers - 1)
+    index = np.arange(len(plan.q))
+    try:
+        shares = pool.shares(len(index))
+        jobs = [(_subset(plan, index[share]), contact, scene_config, record) for share in shares]
+        for k, job in enumerate(jobs[:-1]):
+            pool.submit(k, job)
+        last = _simulate_job(jobs[-1])
+        parts = [pool.result(k) for k in range(len(jobs) - 1)] + [last]
+    finally:
+        pool.close()
+    fields = ("verdict", "touched", "first_contact", "impact_speed", "impact_normal_speed", "final_offset")
+    return SimulationResult(
+        *(np.concatenate([getattr(r, f) for r in parts]) for f in fields),
+        recordings=[rec for r in parts for rec in r.recordings],
+    )
+
+
+def _simulate_job(job: tuple[Plan, ContactConfig, SceneConfig, bool]) -> SimulationResult:
+    plan, contact, scene_config, record = job
+    return simulate(plan, contact, scene_config, record)
 
 
 def _drop(model, speed: float) -> float:

@@ -43,8 +43,9 @@ class Catching(Task):
         "fixed_catch_time": False,  # ablation: t_catch = t_base
         "learn_start": True,  # ablation: the start configuration stays at START
         "test_grid": [5, 5, 4, 5, 4, 2],  # points per axis of the 6-D test grid (4000 states)
-        # widen the training boxes by this fraction of their size on every side (the grid's faces then lie inside)
-        "sample_margin": 0.0,
+        # widen the training boxes by this fraction of their size on every side, so that the test grid's
+        # faces lie inside the training distribution (docs/catching.md)
+        "sample_margin": 0.1,
     }
     # The paper's schedule (Sec. 5.4: 8000 steps, SGD 5e-4, × 0.9 every 100 steps) with three
     # changes that it needs here (docs/catching.md; configs/catching_paper.json is the original):
