@@ -1,6 +1,7 @@
-"""Regenerate docs/results.md: a catching model's figures on the 6-D test grid, beside the paper's.
+"""The "grid" section of docs/results.md: a catching model's figures on the 6-D test grid, beside the paper's.
 
-    .venv/bin/python benchmarks/catching_results.py RUN_DIR [--grid 10 10 5 10 5 2] [--out docs/results.md]
+    .venv/bin/python benchmarks/catching_results.py RUN_DIR [--grid 10 10 5 10 5 2] \
+        [--compare LABEL=PATH ...] [--out docs/results.md]
 
 RUN_DIR is a run directory of ``bandprec train catching`` (or a planner file). The grid
 has the given number of points per axis over the target box (x, y, z, vx, vy, vz; Sec.
@@ -18,9 +19,16 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import torch  # noqa: E402
+import sys  # noqa: E402
+
+import torch  # noqa: E402, F401
 from bandprec_catching import Catching  # noqa: E402
 from bandprec_catching.planner import Catcher  # noqa: E402
+
+from bandprec.train import load_run  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _sections import write_section  # noqa: E402
 
 PAPER = {
     "test_loss_mean": "10.92",
@@ -52,33 +60,80 @@ LABELS = {
 }
 
 
+#: The paper's mean test loss of its ablations (Sec. 5.5), keyed by the task option that makes them.
+PAPER_ABLATION_LOSS = {"fixed_catch_time": "11.17", "learn_start": "10.96"}
+COMPARED = (
+    ("test_loss_mean", "mean test loss"), ("torque_limit_exceeded", "over τ*"), ("velocity_limit_exceeded", "over q̇*"),
+    ("catch_error_mean_mm", "catch error (mm)"), ("catch_error_refined1_mean_mm", "refined (mm)"),
+    ("collisions", "collisions"),
+)
+
+
+def load(path: str) -> Catcher:
+    """A run directory (its final model, else its last checkpoint) or a planner file."""
+    if Path(path).is_dir():
+        _config, task, model = load_run(path)
+        return Catcher(task, model)
+    return Catcher.load(path)
+
+
+def evaluate(path: str, grid: list[int]) -> tuple[dict[str, float], dict, float]:
+    catcher = load(path)
+    task = Catching(**{**catcher.task.options, "test_grid": grid})
+    t0 = time.perf_counter()
+    metrics = task.evaluate(catcher.model, task.test_inputs())
+    return metrics, dict(catcher.task.options), time.perf_counter() - t0
+
+
+def paper_loss(options: dict) -> str:
+    if options.get("fixed_catch_time"):
+        return PAPER_ABLATION_LOSS["fixed_catch_time"]
+    if not options.get("learn_start", True):
+        return PAPER_ABLATION_LOSS["learn_start"]
+    return ""
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dir")
     parser.add_argument("--grid", type=int, nargs=6, default=[10, 10, 5, 10, 5, 2])
+    parser.add_argument("--compare", action="append", default=[], metavar="LABEL=PATH",
+                        help="another model (run directory or planner file) to evaluate on the same grid")
     parser.add_argument("--out", default="docs/results.md")
     args = parser.parse_args()
-    catcher = Catcher.load(args.run_dir)
-    task = Catching(**{**catcher.task.options, "test_grid": args.grid})
-    throws = task.test_inputs()
-    t0 = time.perf_counter()
-    metrics = task.evaluate(catcher.model, throws)
-    elapsed = time.perf_counter() - t0
+    compare = [c.split("=", 1) for c in args.compare]
+    if any(len(c) != 2 for c in compare):
+        parser.error("--compare takes LABEL=PATH")
+    metrics, options, elapsed = evaluate(args.run_dir, args.grid)
+    throws = int(metrics["throws"])
     config_path = Path(args.run_dir) / "config.json"
     config = json.loads(config_path.read_text()) if config_path.is_file() else {}
     rows = "\n".join(
         f"| {LABELS.get(k, k)} | {v:.6g} | {PAPER.get(k, '')} |" for k, v in metrics.items()
     )
-    text = f"""# Catching: results on the test grid
+    others = []
+    for label, path in compare:
+        m, o, t = evaluate(path, args.grid)
+        print(f"{label}: {m}", flush=True)
+        others.append((label, path, m, o, t))
+    table = [
+        "| model | " + " | ".join(name for _, name in COMPARED) + " | paper's test loss |",
+        "|---|" + "---|" * (len(COMPARED) + 1),
+    ]
+    for label, path, m, o in [("this model", args.run_dir, metrics, options)] + [x[:4] for x in others]:
+        table.append(f"| {label} (`{path}`) | " + " | ".join(f"{m[k]:.4g}" for k, _ in COMPARED)
+                     + f" | {paper_loss(o) or ('10.92' if label == 'this model' else '')} |")
+    compare_cmd = "".join(f' --compare "{c}"' for c in args.compare)
+    text = f"""## Figures on the test grid
 
 Regenerate with
 
-    .venv/bin/python benchmarks/catching_results.py {args.run_dir} --grid {' '.join(map(str, args.grid))}
+    .venv/bin/python benchmarks/catching_results.py {args.run_dir} --grid {' '.join(map(str, args.grid))}{compare_cmd}
 
-Model: `{args.run_dir}` (training config: `{json.dumps({k: config[k] for k in ('steps', 'lr', 'damping', 'optimizer') if k in config})}`).
-Test set: a regular grid of {' × '.join(map(str, args.grid))} = {len(throws)} target states over
+Model: `{args.run_dir}` (training config: `{json.dumps({k: config[k] for k in ('steps', 'lr', 'damping', 'optimizer') if k in config})}`, task options `{json.dumps({k: options[k] for k in ('velocity_factor', 'sample_margin')})}`).
+Test set: a regular grid of {' × '.join(map(str, args.grid))} = {throws} target states over
 [0.8, 1.2] × [0, 0.6] × [−0.1, 0.2] m × [−3.7, −2.7] × [−0.5, 0.5] × [−4.1, −3.9] m/s, traced
-back 1 s (Sec. 5.4). Evaluation took {elapsed:.0f} s on {platform.machine()} ({os.cpu_count()} cores).
+back 1 s (Sec. 5.4). Evaluation took {elapsed:.0f} s per model on {platform.machine()} ({os.cpu_count()} cores).
 
 | figure | this model | paper (Sec. 5.5) |
 |---|---|---|
@@ -89,39 +144,16 @@ applied once, and iterated (each further step adds the remaining error again). C
 are checked on the URDF's collision meshes plus a mount column (Pinocchio + coal, pairs
 on adjacent joints left out) at every {int(metrics.get('collision_check_every_knots', 0))}th knot and the last.
 
-## Where the set-up differs from the paper's
+### Recipes and ablations on the same grid
 
-* **Recipe.** The paper's (Sec. 5.4: 8000 steps, SGD 5·10⁻⁴ decaying × 0.9 every 100
-  steps, no damping) diverges here within 3 steps. With damping λ = 3 it trains, but the
-  learning rate has decayed to 6·10⁻⁵ by step 2000 while the position loss still stalls
-  near 0.014 m² (≈ 12 cm), so the blending of α_ṗ, α_b never starts
-  (`configs/catching_paper.json`). The default recipe (`bandprec train catching`) keeps
-  λ = 3 and decays × 0.9 every 1000 steps over 12 000 steps.
-* **c_v = 0.3** (eq. 17; the paper gives no value). With c_v = 0.5 and 8000 steps the
-  model reached a 40 mm mean catch error with 62 of 1000 random throws over a velocity
-  limit (`python -m bandprec_catching.demo` on that run).
-* **Scene.** Mount, bat offset, ball radius and mass are our choices (docs/catching.md);
-  the paper's robot is a two-arm pi4 workerbot whose arm mounting is not given.
-* **Timing.** The paper's ≈ 2 ms is TensorFlow on a notebook CPU; ours is PyTorch on one
-  core of this machine, including one refinement (a second network pass).
-* **Collisions.** The paper reports none; its robot's mounting is unknown. Here the arm
-  is checked against a 0.25 × 0.25 m pedestal column under its base. The paper's
-  self-collision term (a limit on the shoulder-lift angle only) does not keep the
-  forearm off it: a model trained without our extra `mount_clearance` term (forearm and
-  wrist frames kept out of a 0.3 m cylinder around the pedestal below base height + 0.1 m,
-  weight 300) collided in 29 858 of these 50 000 trajectories, all with the pedestal.
-* **Velocity limit.** About 2 % of the grid's trajectories exceed a velocity limit (by
-  up to ≈ 10 %): the grid's corners are the hardest throws, and the soft limit term
-  (α_q̇* = 5, penalty from 90 %) trades them against the catch. Open.
-* **Ablations** (t_catch = t_base; start configuration fixed) need two more full training
-  runs each and have not been run yet: train them with
-  `bandprec train catching --config` and `task_options` `{{"fixed_catch_time": true}}` or
-  `{{"learn_start": false}}`, then rerun this script on their run directories.
+{chr(10).join(table)}
+
+"Over τ*" and "over q̇*" count trajectories that exceed a limit anywhere; "refined" is after
+one refinement; the paper reports no violations for its model and its ablations.
 """
-    Path(args.out).write_text(text)
+    write_section(args.out, "grid", text, title="# Catching: results")
     print(text)
 
 
 if __name__ == "__main__":
-    torch.set_grad_enabled(False)
     main()

@@ -48,7 +48,7 @@ def test_restitution_is_calibrated_and_independent_of_the_impact_speed(e):
 def test_gentle_drop_on_a_level_bat_at_rest_is_caught():
     out = _drop(sim_.ContactConfig(), height=0.005)
     assert out.verdict == sim_.CAUGHT
-    assert out.final_offset < 1e-3
+    assert out.final_offset < 1e-3 and out.contact_offset < 1e-6  # dropped along the axis
     assert 0 < out.impact_speed < 0.5
 
 
@@ -112,7 +112,7 @@ def test_throws_that_cannot_be_served_are_not_simulated(shipped_plan):
 
 def test_parallel_simulation_equals_the_serial_one(shipped_plan):
     serial, parallel = sim_.simulate(shipped_plan), sim_.simulate(shipped_plan, workers=2)
-    for f in ("verdict", "touched", "first_contact", "impact_speed", "impact_normal_speed", "final_offset"):
+    for f in ("verdict", "touched", "first_contact", "impact_speed", "impact_normal_speed", "final_offset", "contact_offset"):
         np.testing.assert_array_equal(getattr(serial, f), getattr(parallel, f))
 
 

@@ -72,13 +72,13 @@ def test_test_set_and_metrics():
 
 
 def test_short_run_reduces_the_loss(tmp_path):
-    config = tr.resolve_config(
-        {"task": "reaching", "steps": 60, "lr_schedule": "constant", "damping": 3.0, "workers": 0,
-         "task_options": {"knots": 20, "hidden": 32, "reach_time": None}}
-    )
+    """60 steps of the default recipe on a small problem bring the tool much closer to the test targets."""
+    config = tr.resolve_config({"task": "reaching", "steps": 60, "workers": 0, "task_options": {"knots": 20, "hidden": 32}})
     tr.train(config, tmp_path / "run", progress=False)
+    _config, task, model = tr.load_run(tmp_path / "run")
+    before = task.evaluate(task.build_model(), task.test_inputs())["position_error_mean_mm"]  # resting at q_0
+    after = task.evaluate(model, task.test_inputs())["position_error_mean_mm"]
+    assert after < 0.75 * before, (before, after)
     with open(tmp_path / "run" / "log.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
-    first = sum(float(r["position"]) for r in rows[:5]) / 5
-    last = sum(float(r["position"]) for r in rows[-5:]) / 5
-    assert last < 0.5 * first, (first, last)
+    assert len(rows) == 60 and all(float(r["total"]) > 0 for r in rows)

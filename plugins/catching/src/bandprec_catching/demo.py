@@ -22,6 +22,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--throws", type=int, default=1000)
     parser.add_argument("--model", help="model file or run directory (default: the shipped model)")
+    parser.add_argument("--simulate", type=int, default=200, help="physics-check this many of the refined plans (0: none)")
     args = parser.parse_args(argv)
     catcher = Catcher.load(args.model)
     throws = sample_throws(args.throws, torch.Generator().manual_seed(7)).numpy()
@@ -43,6 +44,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"trajectories over a torque limit: {int((torque > 1).sum())}, over a velocity limit: {int((velocity > 1).sum())}")
     print(f"peak torque {100 * torque.max():.0f} %, peak velocity {100 * velocity.max():.0f} % of the limits")
     print(f"planning with refinement: {1e3 * elapsed / len(throws):.3f} ms per ball in one batch of {len(throws)}")
+    if args.simulate > 0:
+        import os
+
+        from .simulation import ContactConfig, subset, simulate
+
+        n = min(args.simulate, len(throws))
+        contact = ContactConfig()
+        result = simulate(subset(plan, np.arange(n)), contact, workers=min(2, os.cpu_count() or 1))
+        print(f"MuJoCo contact check of the first {n} refined plans (restitution {contact.restitution}): "
+              f"caught {100 * result.success_rate:.1f} %, " + ", ".join(f"{k} {v}" for k, v in result.counts().items()))
     return 0
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -25,14 +27,31 @@ def catch_error(task: Catching, trajectory: Trajectory) -> torch.Tensor:
     return (task.kinematics.position(qc, task.frame) - trajectory.extras["p_catch"]).norm(dim=-1)
 
 
+#: Batches up to this size run on one thread: their ops are too small to split, and idle
+#: OpenMP threads competing with other work on the machine cost milliseconds.
+SMALL_BATCH = 32
+
+
+@contextlib.contextmanager
+def _threads_for(batch: int) -> Iterator[None]:
+    threads = torch.get_num_threads()
+    if batch <= SMALL_BATCH and threads > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def refine(task: Catching, model: nn.Module, throws: torch.Tensor, iterations: int = 1) -> Trajectory:
     """The a-posteriori refinement of Sec. 5.5, iterated: ask the network again for p_catch + (p_catch − f(q(t_catch)))."""
-    traj = model(throws)
-    aim = torch.zeros_like(throws[:, :3])
-    for _ in range(iterations):
-        qc, _ = at_time(traj.q, traj.q_start, traj.extras["t_catch"], task.dt)
-        aim = aim + traj.extras["p_catch"] - task.kinematics.position(qc, task.frame)
-        traj = model(throws, aim=aim)
+    with _threads_for(len(throws)):
+        traj = model(throws)
+        aim = torch.zeros_like(throws[:, :3])
+        for _ in range(iterations):
+            qc, _ = at_time(traj.q, traj.q_start, traj.extras["t_catch"], task.dt)
+            aim = aim + traj.extras["p_catch"] - task.kinematics.position(qc, task.frame)
+            traj = model(throws, aim=aim, timing=traj.extras)
     return traj
 
 

@@ -102,9 +102,8 @@ class CatchingModel(nn.Module):
         self.register_buffer("t_mean", tb.mean())
         self.to(torch.float64)
 
-    def forward(self, throws: torch.Tensor, aim: torch.Tensor | None = None) -> Trajectory:
-        """``throws`` ``[B, 6]`` = (p0, v0) at t = 0; ``aim`` ``[B, 3]`` shifts the catch position the
-        trajectory network is asked for (the a-posteriori refinement of Sec. 5.5)."""
+    def timing(self, throws: torch.Tensor) -> dict[str, torch.Tensor]:
+        """t_base (eq. 25), t_catch and the ball state then: the ``extras`` of :meth:`forward`."""
         p0, v0 = throws[:, :3], throws[:, 3:]
         t_base, ok = base_time(p0, v0)
         if self.fixed_catch_time:
@@ -114,11 +113,16 @@ class CatchingModel(nn.Module):
             offset = self.catch_time(self.time_input(torch.cat([pb, vb, t_base[:, None]], 1)))
             t_catch = t_base + OFFSET_SCALE * offset
         p_catch, v_catch = flight(p0, v0, t_catch)
-        asked = p_catch if aim is None else p_catch + aim
-        state = self.state_input(torch.cat([asked, v_catch], 1))
-        q = self.q0 + self.trajectory(state, t_catch - self.t_mean)
-        return Trajectory(
-            q=q,
-            q_start=self.q0.expand(len(throws), self.dof),
-            extras={"t_catch": t_catch, "t_base": t_base, "p_catch": p_catch, "v_catch": v_catch, "ok": ok},
-        )
+        return {"t_catch": t_catch, "t_base": t_base, "p_catch": p_catch, "v_catch": v_catch, "ok": ok}
+
+    def forward(
+        self, throws: torch.Tensor, aim: torch.Tensor | None = None, timing: dict[str, torch.Tensor] | None = None
+    ) -> Trajectory:
+        """``throws`` ``[B, 6]`` = (p0, v0) at t = 0; ``aim`` ``[B, 3]`` shifts the catch position the
+        trajectory network is asked for (the a-posteriori refinement of Sec. 5.5); ``timing``: the
+        ``extras`` of an earlier call on the same throws, reused instead of recomputed."""
+        x = self.timing(throws) if timing is None else timing
+        asked = x["p_catch"] if aim is None else x["p_catch"] + aim
+        state = self.state_input(torch.cat([asked, x["v_catch"]], 1))
+        q = self.q0 + self.trajectory(state, x["t_catch"] - self.t_mean)
+        return Trajectory(q=q, q_start=self.q0.expand(len(throws), self.dof), extras=dict(x))

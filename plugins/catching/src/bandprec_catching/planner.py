@@ -104,7 +104,7 @@ class Catcher:
 
 
 def _refined(task: Catching, model: torch.nn.Module, throws: torch.Tensor, iterations: int):
-    return model(throws) if iterations == 0 else refine(task, model, throws, iterations)
+    return refine(task, model, throws, iterations)
 
 
 def export(run_dir: str | os.PathLike[str], path: str | os.PathLike[str]) -> None:

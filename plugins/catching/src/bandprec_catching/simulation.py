@@ -54,6 +54,7 @@ __all__ = [
     "measure_restitution",
     "simulate",
     "simulate_one",
+    "subset",
 ]
 
 CAUGHT, BOUNCED, MISSED, NOT_SERVED = "caught", "bounced out", "missed", "not served"
@@ -190,6 +191,7 @@ class SimulationResult:
     impact_speed: np.ndarray  #: [N] m/s, ball relative to the bat at the contact point, first contact
     impact_normal_speed: np.ndarray  #: [N] m/s, its component along the contact normal
     final_offset: np.ndarray  #: [N] m, ball centre to f(q_T) at the end of the hold
+    contact_offset: np.ndarray  #: [N] m, ball centre's distance from the bat axis at first contact
     recordings: list[Recording | None] = field(default_factory=list)  #: with ``record=True`` (None: never near the bat)
 
     @property
@@ -250,6 +252,7 @@ class Outcome(NamedTuple):
     impact_speed: float  #: m/s, ball relative to the bat's contact point at first contact
     impact_normal_speed: float  #: m/s, its component along the contact normal
     final_offset: float  #: m, ball centre to the resting seat at the end
+    contact_offset: float  #: m, the ball centre's distance from the bat axis at first contact
     recording: Recording | None
 
 
@@ -277,7 +280,7 @@ def drive(
     d.qpos[7:10], d.qpos[10:14] = ball_position, (1.0, 0.0, 0.0, 0.0)
     d.qvel[6:9] = ball_velocity
     d.time = times[0]
-    first, speed, normal_speed = None, 0.0, 0.0
+    first, speed, normal_speed, off_axis = None, 0.0, 0.0, 0.0
     rec_ball, rec_contact = np.empty((steps + 1, 3)), np.zeros(steps + 1, dtype=bool)
     rec_drift = np.zeros(steps + 1)
     end_step, last, seated = int(round((t_end - times[0]) / h)), steps, True
@@ -294,6 +297,8 @@ def drive(
             omega = bat_rot[k] @ bat_qvel[k, 3:]
             rel = velocity - (bat_qvel[k, :3] + np.cross(omega, con.pos - bat_pos[k]))
             first, speed, normal_speed = times[k], float(np.linalg.norm(rel)), float(abs(rel @ con.frame[:3]))
+            r, axis = rec_ball[k] - bat_pos[k], bat_rot[k][:, 2]
+            off_axis = float(np.linalg.norm(r - (r @ axis) * axis))
         if k >= end_step and np.linalg.norm(rec_ball[k] - seat) > c.seat_tolerance:
             seated, last = False, k  # out of the bat after t_end: the verdict is known
             break
@@ -303,7 +308,8 @@ def drive(
     recording = (
         Recording(times[:n], rec_ball[:n], bat_pos[:n], bat_rot[:n], rec_contact[:n], rec_drift[:n]) if record else None
     )
-    return Outcome(verdict, float(first or 0.0), speed, normal_speed, float(np.linalg.norm(rec_ball[last] - seat)), recording)
+    offset = float(np.linalg.norm(rec_ball[last] - seat))
+    return Outcome(verdict, float(first or 0.0), speed, normal_speed, offset, off_axis, recording)
 
 
 def simulate_one(
@@ -319,7 +325,7 @@ def simulate_one(
     near = np.nonzero(np.linalg.norm(ball_knots - bat_knots, axis=1) < c.approach)[0]
     seat = sim.poses(q[-1:])[2][0]
     if len(near) == 0:
-        return Outcome(MISSED, 0.0, 0.0, 0.0, float(np.linalg.norm(ball_knots[-1] - seat)), None)
+        return Outcome(MISSED, 0.0, 0.0, 0.0, float(np.linalg.norm(ball_knots[-1] - seat)), 0.0, None)
     t0 = max(0.0, knot_times[near[0]] - 0.05)
     times = t0 + c.timestep * np.arange(int(math.ceil((t_end + c.hold - t0) / c.timestep)) + 1)
     bat_pos, bat_rot, _ = sim.poses(_joint_path(q, q_start, dt, times))
@@ -344,19 +350,21 @@ def simulate(
     sim = Simulator(scene_config, contact)
     verdict = np.full(n, NOT_SERVED, dtype=object)
     touched = np.zeros(n, dtype=bool)
-    first, speed, normal, offset = (np.zeros(n) for _ in range(4))
+    first, speed, normal, offset, off_axis = (np.zeros(n) for _ in range(5))
     recordings: list[Recording | None] = []
     for i in range(n):
         out = simulate_one(sim, plan.q[i], plan.q_start, plan.dt, plan.p0[i], plan.v0[i], record) if plan.ok[i] else None
         if out is not None:
             verdict[i], touched[i] = out.verdict, out.verdict != MISSED
-            first[i], speed[i], normal[i], offset[i] = out.first_contact, out.impact_speed, out.impact_normal_speed, out.final_offset
+            first[i], speed[i], normal[i] = out.first_contact, out.impact_speed, out.impact_normal_speed
+            offset[i], off_axis[i] = out.final_offset, out.contact_offset
         if record:
             recordings.append(out.recording if out is not None else None)
-    return SimulationResult(verdict.astype(str), touched, first, speed, normal, offset, recordings)
+    return SimulationResult(verdict.astype(str), touched, first, speed, normal, offset, off_axis, recordings)
 
 
-def _subset(plan: Plan, index: np.ndarray) -> Plan:
+def subset(plan: Plan, index: np.ndarray) -> Plan:
+    """The plan of the throws ``index`` only."""
     return dataclasses.replace(
         plan, q=plan.q[index], t_catch=plan.t_catch[index], p_catch=plan.p_catch[index],
         v_catch=plan.v_catch[index], ok=plan.ok[index], p0=plan.p0[index], v0=plan.v0[index],
@@ -373,14 +381,14 @@ def _simulate_in_parallel(
     index = np.arange(len(plan.q))
     try:
         shares = pool.shares(len(index))
-        jobs = [(_subset(plan, index[share]), contact, scene_config, record) for share in shares]
+        jobs = [(subset(plan, index[share]), contact, scene_config, record) for share in shares]
         for k, job in enumerate(jobs[:-1]):
             pool.submit(k, job)
         last = _simulate_job(jobs[-1])
         parts = [pool.result(k) for k in range(len(jobs) - 1)] + [last]
     finally:
         pool.close()
-    fields = ("verdict", "touched", "first_contact", "impact_speed", "impact_normal_speed", "final_offset")
+    fields = ("verdict", "touched", "first_contact", "impact_speed", "impact_normal_speed", "final_offset", "contact_offset")
     return SimulationResult(
         *(np.concatenate([getattr(r, f) for r in parts]) for f in fields),
         recordings=[rec for r in parts for rec in r.recordings],
