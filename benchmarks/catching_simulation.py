@@ -37,7 +37,7 @@ from _sections import write_section  # noqa: E402
 
 RESTITUTIONS = (0.02, 0.1, 0.2, 0.3, 0.5, 0.7)
 FRICTIONS = (0.2, 0.5, 1.0)
-RADII = (0.035, 0.04, 0.045)
+RADII = (0.035, 0.0375, 0.04, 0.0425, 0.045)
 GRID = [10, 10, 5, 10, 5, 2]
 
 
@@ -135,7 +135,7 @@ def main() -> None:
         for states, key in ((throws, "random"), (grid, "grid")):
             for refine in (False, True):
                 plan = catcher.plan(states[:, :3], states[:, 3:], refine=refine)
-                result, seconds = run(plan, contact, args.workers)
+                result, seconds = run(plan, contact, args.workers, catcher.task.scene)
                 print(f"{label} {key} refine={refine}: {pct(result.success_rate)} {result.counts()} ({seconds:.0f} s)", flush=True)
                 cells.append(f"{pct(result.success_rate)} ({result.served} served)")
                 if key == "random" and refine:
@@ -152,7 +152,7 @@ def main() -> None:
         sub = sim.subset(plan, np.arange(min(args.sweep_throws, len(plan.q))))
         cells = []
         for e in RESTITUTIONS:
-            result, seconds = run(sub, dataclasses.replace(contact, restitution=e), args.workers)
+            result, seconds = run(sub, dataclasses.replace(contact, restitution=e), args.workers, catcher.task.scene)
             print(f"{label} e={e}: {pct(result.success_rate)} ({seconds:.0f} s)", flush=True)
             cells.append(pct(result.success_rate))
             if label == models[0][0]:
@@ -165,11 +165,12 @@ def main() -> None:
     lines += ["", f"### Against friction and ball radius ({label0}, refined, first {args.sweep_throws} random throws, "
               f"restitution {contact.restitution})", "", "| setting | success |", "|---|---|"]
     for mu in FRICTIONS:
-        result, _ = run(sub, dataclasses.replace(contact, friction=mu), args.workers)
+        result, _ = run(sub, dataclasses.replace(contact, friction=mu), args.workers, catcher.task.scene)
         lines.append(f"| friction {mu} | {pct(result.success_rate)} |")
+    planned = catcher.task.scene.r_ball
     for r in RADII:
-        result, _ = run(sub, contact, args.workers, SceneConfig(r_ball=r))
-        lines.append(f"| ball radius {r * 1e3:.0f} mm (plans made for 40 mm) | {pct(result.success_rate)} |")
+        result, _ = run(sub, contact, args.workers, dataclasses.replace(catcher.task.scene, r_ball=r))
+        lines.append(f"| ball radius {r * 1e3:.1f} mm (plans made for {planned * 1e3:.1f} mm) | {pct(result.success_rate)} |")
 
     speed, along, reach = bat_speeds(catcher, plan)
     served = plan.ok

@@ -55,6 +55,18 @@ def test_sampled_throws_trace_back_to_the_target_box():
         sample_throws(4, torch.Generator(), margin=0.9)
 
 
+def test_scene_is_a_task_option():
+    small = Catching(scene={"r_ball": 0.0375})
+    assert small.scene.r_ball == 0.0375 and small.scene.cos_theta_max < SceneConfig().cos_theta_max
+    q = torch.tensor([START], dtype=torch.float64)
+    lift = small.kinematics.position(q, small.frame) - Catching().kinematics.position(q, Catching().frame)
+    axis = Catching().kinematics.z_axis(q, Catching().frame)
+    drop = SceneConfig().ball_height - small.scene.ball_height  # the smaller ball sits deeper in the torus
+    torch.testing.assert_close(lift, -drop * axis)
+    with pytest.raises(ValueError, match="unknown scene option"):
+        Catching(scene={"radius": 0.04})
+
+
 def test_scene_frames_and_eq19():
     cfg = SceneConfig()
     assert math.degrees(math.acos(cfg.cos_theta_max)) == pytest.approx(63.54, abs=0.01)

@@ -227,7 +227,14 @@ def animate(
     return path
 
 
-def save_pictures(plan: Plan, i: int, recording: Recording | None, directory: str | os.PathLike[str]) -> list[Path]:
+def save_pictures(
+    plan: Plan, i: int, recording: Recording | None, directory: str | os.PathLike[str],
+    scene_config: SceneConfig = SceneConfig(),
+) -> list[Path]:
     """``catch.png``, ``joints.png`` and ``catch.gif`` of throw i in ``directory``."""
     d = Path(directory)
-    return [catch_figure(plan, i, recording, d / "catch.png"), joint_figure(plan, i, d / "joints.png"), animate(plan, i, recording, d / "catch.gif")]
+    return [
+        catch_figure(plan, i, recording, d / "catch.png", scene_config),
+        joint_figure(plan, i, d / "joints.png", scene_config),
+        animate(plan, i, recording, d / "catch.gif", scene_config),
+    ]

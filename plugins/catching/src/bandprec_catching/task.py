@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from collections.abc import Mapping
 from typing import Any
 
@@ -25,6 +27,14 @@ __all__ = ["START", "Catching"]
 START = (-0.234, -0.487, 1.623, 1.092, -1.425, 0.0)
 
 
+def _scene_config(options: Mapping[str, Any]) -> SceneConfig:
+    fields = {f.name for f in dataclasses.fields(SceneConfig)}
+    unknown = sorted(set(options) - fields)
+    if unknown:
+        raise ValueError(f"unknown scene option(s) {unknown}; expected some of {sorted(fields)}")
+    return SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in options.items()})
+
+
 class Catching(Task):
     """A UR10 catches a ball in a torus bat and balances it until it stops (Sec. 5)."""
 
@@ -46,6 +56,7 @@ class Catching(Task):
         # widen the training boxes by this fraction of their size on every side, so that the test grid's
         # faces lie inside the training distribution (docs/catching.md)
         "sample_margin": 0.1,
+        "scene": {},  # SceneConfig fields to change, e.g. {"r_ball": 0.0375}
     }
     # The paper's schedule (Sec. 5.4: 8000 steps, SGD 5e-4, × 0.9 every 100 steps) with three
     # changes that it needs here (docs/catching.md; configs/catching_paper.json is the original):
@@ -57,7 +68,7 @@ class Catching(Task):
 
     def __init__(self, **options: Any) -> None:
         super().__init__(**options)
-        self.scene = SceneConfig()
+        self.scene = _scene_config(self.options["scene"])
         self._robot = robot(self.scene)
         self.kinematics = Kinematics(self._robot)
         self.frame = self.kinematics.frame_id(BALL_FRAME)
