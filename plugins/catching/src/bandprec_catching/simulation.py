@@ -79,7 +79,7 @@ class ContactConfig:
     friction: float = 0.5  #: sliding friction coefficient
     torsional_friction: float = 0.005  #: m
     rolling_friction: float = 0.0005  #: m (rolling-resistance coefficient ≈ 0.012 × r_ball)
-    ball_inertia: float = 2.0 / 3.0  #: moment of inertia / (m r²): 2/3 for a thin-walled (tennis) ball
+    ball_inertia: float = 0.4  #: moment of inertia / (m r²): 2/5 for a solid (foam) ball, 2/3 for a thin shell
     segments: int = 32  #: capsules in the ring
     timestep: float = 0.00025  #: physics step (16 steps per impact)
     hold: float = 0.5  #: s the arm rests at q_T after the trajectory, the ball must stay
@@ -125,10 +125,6 @@ def _calibrated_damping_ratio(restitution: float, contact_time: float, timestep:
 
 
 def contact_model(scene_config: SceneConfig = SceneConfig(), contact: ContactConfig = ContactConfig()):
-    return _model_xml(scene_config, contact, *contact.solref)
-
-
-def _model_xml(scene_config: SceneConfig, contact: ContactConfig, tc: float, zeta: float):
     """The MuJoCo model: body ``bat`` (a ring of capsules about its z axis, the torus of Sec. 5.1) and ``ball``.
 
     Both are free bodies; the bat's origin is the torus centre (the Pinocchio frame ``bat``).
@@ -136,6 +132,10 @@ def _model_xml(scene_config: SceneConfig, contact: ContactConfig, tc: float, zet
     rests exactly at f(q) without penetration; their ends lie R(1/cos(π/n) − 1) outside it
     (0.23 mm for n = 32).
     """
+    return _model_xml(scene_config, contact, *contact.solref)
+
+
+def _model_xml(scene_config: SceneConfig, contact: ContactConfig, tc: float, zeta: float):
     mujoco = _mujoco()
     n = contact.segments
     r = scene_config.r_major / math.cos(math.pi / n)
