@@ -1,4 +1,4 @@
-"""The "grid" section of docs/results.md: a catching model's figures on the 6-D test grid, beside the paper's.
+r"""The "grid" section of docs/results.md: a catching model's figures on the 6-D test grid, beside the paper's.
 
     .venv/bin/python benchmarks/catching_results.py RUN_DIR [--grid 10 10 5 10 5 2] \
         [--compare LABEL=PATH ...] [--out docs/results.md]

@@ -1,4 +1,4 @@
-"""Physics-checked catch success (MuJoCo) of catching models: the "simulation" section of docs/results.md.
+r"""Physics-checked catch success (MuJoCo) of catching models: the "simulation" section of docs/results.md.
 
     .venv/bin/python benchmarks/catching_simulation.py \\
         --model "LABEL=RUN_DIR_OR_MODEL_FILE" [--model ...] [--throws 1000] [--grid-states 1000] \\
@@ -35,7 +35,7 @@ from bandprec.train import load_run  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402
 
-RESTITUTIONS = (0.02, 0.1, 0.2, 0.3, 0.5, 0.7)
+RESTITUTIONS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)  # below ≈ 0.023 the default contact time and step cannot go
 FRICTIONS = (0.2, 0.5, 1.0)
 RADII = (0.035, 0.0375, 0.04, 0.0425, 0.045)
 GRID = [10, 10, 5, 10, 5, 2]
@@ -64,7 +64,7 @@ def bat_speeds(catcher: Catcher, plan: Plan) -> tuple[np.ndarray, np.ndarray, np
     any joint velocity within the limits could give there (Σ_j |u·J_j| q̇*_j, u the ball's direction)."""
     from bandprec.robots import UR10_MAX_VELOCITY
 
-    k = np.clip(np.round(plan.t_catch / plan.dt).astype(int), 1, plan.q.shape[1] - 1)
+    k = np.clip(np.floor(plan.t_catch / plan.dt).astype(int), 1, plan.q.shape[1] - 1)  # the interval of t_catch
     rows = np.arange(len(k))
     q = torch.from_numpy(plan.q[rows, k - 1])
     jac = catcher.task.kinematics.jacobian(q, catcher.task.frame)[:, :3].numpy()
@@ -76,7 +76,7 @@ def bat_speeds(catcher: Catcher, plan: Plan) -> tuple[np.ndarray, np.ndarray, np
     return speed, along, reach
 
 
-def run(plan: Plan, contact: sim.ContactConfig, workers: int, scene_config: SceneConfig = SceneConfig()):
+def run(plan: Plan, contact: sim.ContactConfig, workers: int, scene_config: SceneConfig | None = None):
     t0 = time.perf_counter()
     result = sim.simulate(plan, contact, scene_config, workers=workers)
     return result, time.perf_counter() - t0
@@ -105,6 +105,7 @@ def main() -> None:
     grid = Catching(test_grid=GRID).test_inputs().numpy()
     grid = grid[:: max(1, len(grid) // args.grid_states)][: args.grid_states]
     started = time.perf_counter()
+    scene0 = load(models[0][1]).task.scene
     lines = [
         "## Does the ball stay in the bat? (MuJoCo contact simulation)",
         "",
@@ -112,11 +113,11 @@ def main() -> None:
         "",
         "    .venv/bin/python benchmarks/catching_simulation.py " + " ".join(f'--model "{m}"' for m in args.model)
         + f" --throws {args.throws} --grid-states {args.grid_states} --sweep-throws {args.sweep_throws}"
-        + f" --sweep-models {args.sweep_models} --workers {args.workers}",
+        + f" --sweep-models {args.sweep_models} --workers {args.workers} --out {args.out} --plot {args.plot}",
         "",
         "Each plan is executed in MuJoCo (`bandprec_catching.simulate`, docs/simulation.md): the bat, a ring of "
         f"{contact.segments} capsules, follows the plan's forward kinematics, the ball is a free sphere (r = "
-        f"{SceneConfig().r_ball * 1e3:.0f} mm, {SceneConfig().ball_mass * 1e3:.0f} g). Default contact: restitution "
+        f"{scene0.r_ball * 1e3:.0f} mm, {scene0.ball_mass * 1e3:.0f} g). Default contact: restitution "
         f"{contact.restitution}, contact time {contact.contact_time * 1e3:.0f} ms, friction {contact.friction}, "
         f"rolling friction {contact.rolling_friction * 1e3:.1f} mm, step {contact.timestep * 1e3:.2f} ms. "
         f"*Caught*: the ball's centre stays within {contact.seat_tolerance * 1e3:.0f} mm of f(q_T) through a "
@@ -135,7 +136,7 @@ def main() -> None:
         for states, key in ((throws, "random"), (grid, "grid")):
             for refine in (False, True):
                 plan = catcher.plan(states[:, :3], states[:, 3:], refine=refine)
-                result, seconds = run(plan, contact, args.workers, catcher.task.scene)
+                result, seconds = run(plan, contact, args.workers)
                 print(f"{label} {key} refine={refine}: {pct(result.success_rate)} {result.counts()} ({seconds:.0f} s)", flush=True)
                 cells.append(f"{pct(result.success_rate)} ({result.served} served)")
                 if key == "random" and refine:
@@ -152,7 +153,7 @@ def main() -> None:
         sub = sim.subset(plan, np.arange(min(args.sweep_throws, len(plan.q))))
         cells = []
         for e in RESTITUTIONS:
-            result, seconds = run(sub, dataclasses.replace(contact, restitution=e), args.workers, catcher.task.scene)
+            result, seconds = run(sub, dataclasses.replace(contact, restitution=e), args.workers)
             print(f"{label} e={e}: {pct(result.success_rate)} ({seconds:.0f} s)", flush=True)
             cells.append(pct(result.success_rate))
             if label == models[0][0]:
@@ -165,7 +166,7 @@ def main() -> None:
     lines += ["", f"### Against friction and ball radius ({label0}, refined, first {args.sweep_throws} random throws, "
               f"restitution {contact.restitution})", "", "| setting | success |", "|---|---|"]
     for mu in FRICTIONS:
-        result, _ = run(sub, dataclasses.replace(contact, friction=mu), args.workers, catcher.task.scene)
+        result, _ = run(sub, dataclasses.replace(contact, friction=mu), args.workers)
         lines.append(f"| friction {mu} | {pct(result.success_rate)} |")
     planned = catcher.task.scene.r_ball
     for r in RADII:
@@ -182,8 +183,9 @@ def main() -> None:
         f"{along[served].mean():.2f} m/s (c_v = {catcher.task.options['velocity_factor']} asks for "
         f"{catcher.task.options['velocity_factor'] * speed[served].mean():.2f}), and with every joint at its velocity "
         f"limit in the best direction it could reach at most {reach[served].mean():.2f} m/s there (min "
-        f"{reach[served].min():.2f}, max {reach[served].max():.2f}): the UR10 cannot match the ball's velocity, so it "
-        f"meets the ball at {full.impact_speed[full.touched].mean():.2f} m/s relative, "
+        f"{reach[served].min():.2f}, max {reach[served].max():.2f}; for "
+        f"{int((reach[served] >= speed[served]).sum())} of {int(served.sum())} throws as much as the ball's speed). "
+        f"The bat meets the ball at {full.impact_speed[full.touched].mean():.2f} m/s relative, "
         f"{full.impact_normal_speed[full.touched].mean():.2f} m/s along the contact normals.",
     ]
 
@@ -193,11 +195,12 @@ def main() -> None:
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for e, result in sorted(by_e.items()):
-        if e not in (0.02, 0.1, 0.3):
+        if e not in (0.05, 0.1, 0.3):
             continue
         n = len(result.verdict)
+        touched = result.touched  # served throws whose ball met the bat
         for ax, x in ((axes[0], errors[:n]), (axes[1], result.contact_offset * 1e3)):
-            idx = np.digitize(x, bins) - 1
+            idx = np.where(touched, np.digitize(x, bins) - 1, -1)
             rate = [np.mean(result.verdict[idx == b] == sim.CAUGHT) if (idx == b).sum() >= 5 else np.nan for b in range(len(bins) - 1)]
             centres = [(bins[b] + min(bins[b + 1], 40)) / 2 for b in range(len(bins) - 1)]
             ax.plot(centres, 100 * np.array(rate), marker="o", label=f"restitution {e}")
@@ -210,12 +213,13 @@ def main() -> None:
         ax.legend()
         ax.set_ylim(-3, 103)
     save_figure(fig, args.plot)
-    idx = np.digitize(full.contact_offset * 1e3, [3.0])
+    idx = np.where(full.touched, np.digitize(full.contact_offset * 1e3, [3.0]), -1)
     lines += [
         "",
-        f"![success against the error]({Path(args.plot).relative_to(Path(args.out).parent).as_posix()})",
+        f"![success against the error]({os.path.relpath(args.plot, Path(args.out).parent)})",
         "",
-        f"Binned over the first {args.sweep_throws} refined random throws of {label0} (bins with ≥ 5 throws). "
+        f"Binned over the first {args.sweep_throws} refined random throws of {label0} that touched the bat (bins "
+        f"with ≥ 5 throws). "
         f"At the default contact, {pct(np.mean(full.verdict[idx == 0] == sim.CAUGHT))} of the "
         f"{int((idx == 0).sum())} throws whose ball met the bat within 3 mm of its axis were caught, "
         f"{pct(np.mean(full.verdict[idx == 1] == sim.CAUGHT))} of the {int((idx == 1).sum())} others.",

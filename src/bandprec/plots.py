@@ -18,6 +18,8 @@ def load_log(run_dir: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         raise FileNotFoundError(f"no training log at {path} (is {run_dir} a bandprec run directory?)")
     with path.open(newline="") as fh:
         rows = list(csv.DictReader(fh))
+    if rows and any(v in (None, "") for v in rows[-1].values()):
+        rows = rows[:-1]  # a run still writing its last row
     if not rows:
         raise ValueError(f"{path} holds no logged steps yet")
     try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -41,8 +42,15 @@ def _drop(contact, height, speed=0.0, tilt_deg=0.0, velocity=(0.0, 0.0, 0.0), t_
 def test_restitution_is_calibrated_and_independent_of_the_impact_speed(e):
     contact = sim_.ContactConfig(restitution=e)
     assert sim_.measure_restitution(contact, 2.0) == pytest.approx(e, abs=1e-3)  # the calibration speed
-    for speed in (0.5, 1.0, 3.0):  # normal impact speeds of planned catches are ≈ 2 m/s
-        assert sim_.measure_restitution(contact, speed) == pytest.approx(e, abs=0.03)
+    for speed in (0.5, 1.3, 3.0, 4.5):  # normal impact speeds of planned catches are ≈ 2 m/s
+        assert sim_.measure_restitution(contact, speed) == pytest.approx(e, abs=0.02)
+
+
+def test_restitution_is_monotone_in_the_damping_and_its_floor_is_refused():
+    rates = [sim_.measure_restitution(sim_.ContactConfig(restitution=e)) for e in (0.05, 0.1, 0.15, 0.2, 0.25)]
+    np.testing.assert_allclose(rates, [0.05, 0.1, 0.15, 0.2, 0.25], atol=2e-3)
+    with pytest.raises(ValueError, match="below"):
+        sim_.ContactConfig(restitution=0.01).solref
 
 
 def test_gentle_drop_on_a_level_bat_at_rest_is_caught():
@@ -57,6 +65,15 @@ def test_hard_impact_on_a_static_bat_bounces_out():
     assert out.verdict == sim_.BOUNCED
     assert out.impact_speed == pytest.approx(5.0, abs=0.05)
     assert out.recording.ball[:, 2].max() > out.recording.ball[0, 2] + 0.1  # it flew up, out of the torus
+
+
+def test_impact_speed_is_relative_to_a_moving_bat():
+    """A ball falling at 2 m/s (gaining g·t) onto a bat rising at 1 m/s meets it at 3 m/s + g·t."""
+    out = _drop(sim_.ContactConfig(), height=0.02, speed=2.0, velocity=(0.0, 0.0, 1.0), t_end=0.1, duration=0.2)
+    expected = 3.0 + 9.81 * out.first_contact
+    assert out.first_contact > 0.005 and out.impact_speed == pytest.approx(expected, abs=0.01)
+    # dropped along the axis, it meets the ring all round, along the torus's contact normals (θ_max off the axis)
+    assert out.impact_normal_speed == pytest.approx(expected * SCENE.cos_theta_max, abs=0.05)
 
 
 def test_a_bat_that_moves_away_misses_the_ball():
@@ -96,12 +113,13 @@ def test_the_bat_follows_the_plan(shipped_plan):
         np.testing.assert_allclose(rec.bat_position[k], data.oMf[frame].translation, atol=1e-12)
         np.testing.assert_allclose(rec.bat_rotation[k], data.oMf[frame].rotation, atol=1e-12)
     before = rec.time < rec.time[np.argmax(rec.contact)] if rec.contact.any() else slice(None)
-    assert rec.bat_drift[before].max() < 1e-9
+    assert rec.bat_drift[before].max() < 1e-9 and rec.bat_rotation_drift[before].max() < 1e-9
     assert rec.bat_drift.max() < 1e-4  # the 10 kg bat yields little to the 57 g ball within one step
+    assert rec.bat_rotation_drift.max() < 1e-3
 
 
 def test_throws_that_cannot_be_served_are_not_simulated(shipped_plan):
-    plan = shipped_plan
+    plan = dataclasses.replace(shipped_plan, ok=shipped_plan.ok.copy())
     plan.ok[1] = False
     result = sim_.simulate(plan)
     assert result.verdict[1] == sim_.NOT_SERVED

@@ -76,7 +76,7 @@ def _simulate(args: argparse.Namespace) -> int:
         throws = sample_throws(args.throws, torch.Generator().manual_seed(args.seed))
     throws = throws.numpy()
     plan = catcher.plan(throws[:, :3], throws[:, 3:], refine=not args.no_refine)
-    result = simulate(plan, contact, catcher.task.scene, workers=args.workers)
+    result = simulate(plan, contact, workers=args.workers)
     counts = result.counts()
     touched = result.touched
     summary = {
@@ -126,13 +126,13 @@ def _run(args: argparse.Namespace) -> int:
         from .pictures import save_pictures
         from .simulation import simulate
 
-        result = simulate(plan, _contact(args), catcher.task.scene, record=True)
+        result = simulate(plan, _contact(args), record=True)
         recording = result.recordings[0] if result.recordings else None
         if result.touched[0]:
             print(f"simulated: {result.verdict[0]} (first contact at {result.first_contact[0]:.3f} s, "
                   f"impact {result.impact_speed[0]:.2f} m/s relative to the bat)")
         else:
             print(f"simulated: {result.verdict[0]}")
-        for path in save_pictures(plan, 0, recording, args.plot, catcher.task.scene):
+        for path in save_pictures(plan, 0, recording, args.plot):
             print(f"written {path}")
     return 0

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
 
         n = min(args.simulate, len(throws))
         contact = ContactConfig()
-        result = simulate(subset(plan, np.arange(n)), contact, catcher.task.scene, workers=min(2, os.cpu_count() or 1))
+        result = simulate(subset(plan, np.arange(n)), contact, workers=min(2, os.cpu_count() or 1))
         print(f"MuJoCo contact check of the first {n} refined plans (restitution {contact.restitution}): "
               f"caught {100 * result.success_rate:.1f} %, " + ", ".join(f"{k} {v}" for k, v in result.counts().items()))
     return 0

@@ -3,8 +3,9 @@
 The arm is drawn as its kinematic skeleton (the origins of the joints and of ``tool0``
 from Pinocchio), the bat as its torus circle; the ball's path comes from the contact
 simulation when a :class:`~bandprec_catching.simulation.Recording` is given, else from
-the drag-free flight. The green arrow is −F_r, the direction the bat pushes the ball
-(eq. 21), drawn after the catch.
+the drag-free flight until t_catch and the ball carried at f(q) after it (as the paper's
+Fig. 4 does). The green arrow is F/m = f̈ − g, the bat's push on the ball that the balance
+term (eqs. 20–23) keeps within θ_max of the bat axis, drawn from the catch on.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ class _Skeleton:
         pin.framesForwardKinematics(self.model, self.data, q)
         joints = [self.data.oMi[j].translation for j in range(1, self.model.njoints)]
         base = np.array(self.config.base_position)
-        points = np.array([base - [0, 0, 0.0], *joints, self.data.oMf[self.tool].translation])
+        points = np.array([base, *joints, self.data.oMf[self.tool].translation])
         bat = self.data.oMf[self.bat]
         phi = np.linspace(0, 2 * math.pi, 40)
         ring = bat.translation + self.config.r_major * (
@@ -60,7 +61,9 @@ def _knot_path(plan: Plan, i: int) -> np.ndarray:
     return np.concatenate([plan.q_start[None], plan.q[i]], axis=0)
 
 
-def _ball_path(plan: Plan, i: int, recording: Recording | None, times: np.ndarray) -> np.ndarray:
+def _ball_path(plan: Plan, i: int, recording: Recording | None, times: np.ndarray, seats: np.ndarray | None = None) -> np.ndarray:
+    """The ball's centre at ``times``: the recording where it has one, else the flight until t_catch and,
+    given the seats f(q(times)), the ball carried in the bat after it."""
     free = flight(torch.from_numpy(plan.p0[i])[None], torch.from_numpy(plan.v0[i])[None], torch.from_numpy(times))[0]
     path = free.numpy()
     if recording is not None:
@@ -68,14 +71,16 @@ def _ball_path(plan: Plan, i: int, recording: Recording | None, times: np.ndarra
         for axis in range(3):
             path[inside, axis] = np.interp(times[inside], recording.time, recording.ball[:, axis])
         path[times > recording.time[-1]] = recording.ball[-1]
+    elif seats is not None:
+        after = times >= plan.t_catch[i]
+        path[after] = seats[after]
     return path
 
 
 def _reaction(seats: np.ndarray, dt: float) -> np.ndarray:
-    """−F_r/m per knot: the bat's push on a ball carried at f(q), f̈ − g (eq. 21), by central differences."""
-    acc = np.zeros_like(seats)
-    acc[1:-1] = (seats[2:] - 2 * seats[1:-1] + seats[:-2]) / dt**2
-    return acc - np.asarray(GRAVITY)
+    """F/m per knot 0..T: the bat's push on a ball carried at f(q), f̈ − g, with f(q_{T+1}) = f(q_T) (eqs. 20–21)."""
+    p = np.concatenate([seats[:1], seats, seats[-1:]])
+    return (p[2:] - 2 * p[1:-1] + p[:-2]) / dt**2 - np.asarray(GRAVITY)
 
 
 def _scene_axes(ax, points: np.ndarray) -> None:
@@ -92,6 +97,7 @@ def _scene_axes(ax, points: np.ndarray) -> None:
 
 
 def _draw_pedestal(ax, config: SceneConfig) -> None:
+    """The mount column under the base (as the collision check assumes it)."""
     x, y, z = config.base_position
     phi = np.linspace(0, 2 * math.pi, 30)
     for h in (z, z - 0.5):
@@ -114,43 +120,46 @@ def _draw_arm(ax, skeleton: _Skeleton, q: np.ndarray, alpha: float, ball: np.nda
 
 def catch_figure(
     plan: Plan, i: int = 0, recording: Recording | None = None, path: str | os.PathLike[str] = "catch.png",
-    scene_config: SceneConfig = SceneConfig(),
+    scene_config: SceneConfig | None = None,
 ) -> Path:
-    """Fig. 4 for one throw: the arm at the start, halfway to the catch, at the catch and at the end,
-    with the ball's path and −F_r (green) after the catch."""
+    """Fig. 4 for one throw: the arm at the start, halfway to the catch, at the catch, halfway to the end
+    and at the end, with the ball's path and the bat's push on the ball (green) from the catch on."""
     plt = pyplot()
-    skeleton = _Skeleton(scene_config)
+    skeleton = _Skeleton(scene_config or plan.scene)
     knots = _knot_path(plan, i)
     times = np.arange(len(knots)) * plan.dt
-    ball = _ball_path(plan, i, recording, times)
     seats = np.array([skeleton(q)[2] for q in knots])
+    ball = _ball_path(plan, i, recording, times, seats)
     reaction = _reaction(seats, plan.dt)
-    catch_knot = min(int(round(plan.t_catch[i] / plan.dt)), len(knots) - 1)
-    picks = [0, catch_knot // 2, catch_knot, len(knots) - 1]
+    end = len(knots) - 1
+    catch_knot = min(int(math.ceil(plan.t_catch[i] / plan.dt)), end)  # the first knot of eq. 23's sum
+    picks = [0, catch_knot // 2, catch_knot, (catch_knot + end) // 2, end]
     near = times >= plan.t_catch[i] - 0.25  # the last 0.25 s of the flight and what follows
     bound = np.vstack([ball[near], *(skeleton(knots[k])[0] for k in picks)])
-    fig = plt.figure(figsize=(16, 4.8))
+    fig = plt.figure(figsize=(19, 4.6))
     for n, k in enumerate(picks):
         ax = fig.add_subplot(1, len(picks), n + 1, projection="3d")
-        _draw_pedestal(ax, scene_config)
+        _draw_pedestal(ax, skeleton.config)
         ax.plot(*ball[near].T, color="orange", lw=1.2, ls="--")
-        _draw_arm(ax, skeleton, knots[k], 1.0, ball[k] if near[k] else None, reaction[k] if k > catch_knot else None)
+        _draw_arm(ax, skeleton, knots[k], 1.0, ball[k] if near[k] else None, reaction[k] if k >= catch_knot else None)
         _scene_axes(ax, bound)
-        label = ("start", "approach", "catch", "end")[n]
+        label = ("start", "approach", "catch", "balancing", "end")[n]
         ax.set_title(f"{label}: t = {k * plan.dt:.2f} s", fontsize=10)
     fig.suptitle(
-        "blue: arm (joint origins), red: bat, orange: ball and its path, green: −F_r, the bat's push on the ball (eq. 21)",
+        "blue: arm (joint origins), red: bat, orange: ball and its path, green: f̈ − g, the bat's push on the ball (eqs. 20–23)",
         fontsize=9,
     )
     return save_figure(fig, path)
 
 
-def joint_figure(plan: Plan, i: int = 0, path: str | os.PathLike[str] = "joints.png", scene_config: SceneConfig = SceneConfig()) -> Path:
+def joint_figure(
+    plan: Plan, i: int = 0, path: str | os.PathLike[str] = "joints.png", scene_config: SceneConfig | None = None
+) -> Path:
     """Joint angles, velocities and torques (eqs. 5–7) over time, the limits dashed, the catch time dotted."""
     from bandprec.residuals import ResidualContext
 
     plt = pyplot()
-    rob = robot(scene_config)
+    rob = robot(scene_config or plan.scene)
     q = plan.q[i][None]
     start = np.repeat(plan.q_start[None, None], 2, axis=1)
     ctx = ResidualContext(rob, plan.dt, q, start)
@@ -163,7 +172,7 @@ def joint_figure(plan: Plan, i: int = 0, path: str | os.PathLike[str] = "joints.
     for j, name in enumerate(names):
         c = colors[j % len(colors)]
         axes[0].plot(t, np.degrees(knots[:, j]), color=c, label=name)
-        axes[1].plot(t, np.degrees(vel[:, j]), color=c)
+        axes[1].plot(t, np.degrees(vel[:, j]), color=c, drawstyle="steps-post")  # constant between knots
         axes[2].plot(t, tau[:, j], color=c)
         for ax, lim in ((axes[1], np.degrees(rob.max_velocity[j])), (axes[2], rob.max_torque[j])):
             ax.axhline(lim, color=c, ls="--", lw=0.7)
@@ -184,22 +193,22 @@ def joint_figure(plan: Plan, i: int = 0, path: str | os.PathLike[str] = "joints.
 
 def animate(
     plan: Plan, i: int = 0, recording: Recording | None = None, path: str | os.PathLike[str] = "catch.gif",
-    scene_config: SceneConfig = SceneConfig(), every: int = 4, fps: int = 25,
+    scene_config: SceneConfig | None = None, every: int = 4, fps: int = 25,
 ) -> Path:
     """A GIF of the catch (every ``every``-th knot, then the hold if the recording has one)."""
     plt = pyplot()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
-    skeleton = _Skeleton(scene_config)
+    skeleton = _Skeleton(scene_config or plan.scene)
     knots = _knot_path(plan, i)
     end = len(knots) - 1
     t_last = recording.time[-1] if recording is not None else end * plan.dt
     times = np.arange(0.0, t_last + 1e-9, every * plan.dt)
-    ball = _ball_path(plan, i, recording, times)
     s = np.clip(times / plan.dt, 0, end)
     k0 = np.minimum(np.floor(s).astype(int), end - 1)
     q_t = knots[k0] + (s - k0)[:, None] * (knots[k0 + 1] - knots[k0])
     frames = [skeleton(q) for q in q_t]
+    ball = _ball_path(plan, i, recording, times, np.array([f[2] for f in frames]))
     fig = plt.figure(figsize=(6, 5.5))
     ax = fig.add_subplot(projection="3d")
     near = times >= plan.t_catch[i] - 0.2
@@ -207,7 +216,7 @@ def animate(
 
     def draw(n: int):
         ax.cla()
-        _draw_pedestal(ax, scene_config)
+        _draw_pedestal(ax, skeleton.config)
         ax.plot(*ball[near][: max(0, n + 1 - int(np.argmax(near)))].T, color="orange", lw=1, ls="--")
         points, ring, _, _ = frames[n]
         ax.plot(*points.T, color="tab:blue", lw=5, solid_capstyle="round")
@@ -229,7 +238,7 @@ def animate(
 
 def save_pictures(
     plan: Plan, i: int, recording: Recording | None, directory: str | os.PathLike[str],
-    scene_config: SceneConfig = SceneConfig(),
+    scene_config: SceneConfig | None = None,
 ) -> list[Path]:
     """``catch.png``, ``joints.png`` and ``catch.gif`` of throw i in ``directory``."""
     d = Path(directory)

@@ -13,6 +13,7 @@ import torch
 from bandprec.train import CheckpointError, load_checkpoint, save_atomic
 
 from .evaluation import refine
+from .scene import SceneConfig
 from .task import Catching
 
 __all__ = ["SHIPPED_MODEL", "Catcher", "Plan", "export"]
@@ -37,6 +38,7 @@ class Plan:
     p0: np.ndarray  #: [N, 3] the throws as given: initial ball position at t = 0
     v0: np.ndarray  #: [N, 3] initial ball velocity at t = 0
     dt: float = 0.008
+    scene: SceneConfig = SceneConfig()  #: the geometry the model was trained for (mount, bat, ball)
 
 
 class Catcher:
@@ -100,6 +102,7 @@ class Catcher:
             p0=p0.copy(),
             v0=v0.copy(),
             dt=self.task.dt,
+            scene=self.task.scene,
         )
 
 

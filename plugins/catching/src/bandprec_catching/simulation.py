@@ -1,13 +1,14 @@
 """Does the ball stay in the bat? A MuJoCo contact simulation of planned catches.
 
-The paper could only replay plans kinematically (Sec. 6). Here the ball is a free
+The paper could only replay plans kinematically (Sec. 5.5). Here the ball is a free
 sphere and the bat a ring of capsules that follows the plan: at every physics step its
 pose is the forward kinematics of the planned joint trajectory, interpolated between
 the 125 Hz knots as a velocity-commanded controller executes it (piecewise-linear q,
 eqs. 4–5), and its velocity over the step is the one that carries it to the next
 pose, so the contact sees the plan's bat velocity (a teleported mocap body would meet
 the ball at rest, DESIGN.md §3). The bat is heavy (10 kg against 57 g) and gravity
-compensated, and its state is reset every step, so the ball cannot push it off the plan.
+compensated, with an isotropic inertia (no gyroscopic torque within a step), and its state
+is reset every step, so the ball cannot push it off the plan.
 
 Only the bat and the ball collide; the arm's links are not in the contact model. The
 ball flies drag-free, so its flight is exact until it comes near the bat; the
@@ -19,7 +20,8 @@ contact time, sliding friction 0.5, rolling friction 0.5 mm. The paper assumes a
 inelastic impact ("some kinetic energy can be absorbed on impact", eq. 17); an 80 mm,
 57 g ball is a light foam ball, not a tennis ball. MuJoCo's soft contact is a
 mass-normalised spring-damper (``solref`` = time constant, damping ratio ζ); ζ is
-calibrated so that a straight drop onto the bat rebounds with the set restitution.
+calibrated so that a straight drop onto the bat rebounds with the set restitution
+(averaged over where within a physics step the contact begins).
 """
 
 from __future__ import annotations
@@ -98,6 +100,8 @@ class ContactConfig:
             raise ValueError("friction coefficients must be ≥ 0 and ball_inertia > 0")
         if self.segments < 8 or self.hold < 0 or self.seat_tolerance <= 0:
             raise ValueError("segments must be ≥ 8, hold ≥ 0 and seat_tolerance > 0")
+        if min(self.timestep, self.rest_speed, self.approach) <= 0:
+            raise ValueError("timestep, rest_speed and approach must be positive")
 
     @property
     def solref(self) -> tuple[float, float]:
@@ -106,20 +110,34 @@ class ContactConfig:
         return _time_constant(zeta, self.contact_time), zeta
 
 
+#: Phases of the first contact within a physics step that the calibration averages over.
+_PHASES = (0.0, 0.25, 0.5, 0.75)
+
+
 def _time_constant(zeta: float, contact_time: float) -> float:
-    """MuJoCo's contact spring has natural frequency 1/(time constant · ζ); its damped half period is contact_time."""
-    omega = math.pi / contact_time / math.sqrt(max(1 - zeta**2, 1e-6)) if zeta < 1 else math.pi / contact_time
-    return 1.0 / (omega * zeta)
+    """MuJoCo's contact spring has natural frequency ω = 1/(time constant · ζ); ω = π/contact_time is held fixed,
+    so the stiffness does not change with ζ and the rebound falls monotonically as ζ grows."""
+    return contact_time / (math.pi * zeta)
 
 
 @functools.lru_cache(maxsize=64)
 def _calibrated_damping_ratio(restitution: float, contact_time: float, timestep: float, segments: int) -> float:
-    """Bisect ζ for the measured restitution. A unilateral spring-damper lets go before it is unloaded,
-    so the textbook ζ = −ln e / √(π² + ln² e) rebounds harder than e (0.24 for e = 0.05)."""
-    lo, hi = 0.0, 3.0
-    for _ in range(40):
+    """Bisect ζ for the measured restitution (a unilateral spring-damper lets go before it is unloaded,
+    so the textbook ζ = −ln e / √(π² + ln² e) rebounds harder than e: 0.24 for e = 0.05).
+
+    ζ stays below contact_time/(2π·timestep), where the time constant reaches MuJoCo's floor of two
+    steps; a restitution below what that ζ gives is refused.
+    """
+    lo, hi = 0.0, contact_time / (2 * math.pi * timestep)
+    lowest = _rebound(_time_constant(hi, contact_time), hi, contact_time, timestep, segments)
+    if restitution < lowest:
+        raise ValueError(
+            f"restitution {restitution} is below the {lowest:.3f} that contact_time {contact_time} s reaches with "
+            f"timestep {timestep} s: lengthen contact_time or shorten timestep"
+        )
+    for _ in range(30):
         zeta = (lo + hi) / 2
-        e = _rebound(_time_constant(zeta, contact_time), zeta, timestep, segments)
+        e = _rebound(_time_constant(zeta, contact_time), zeta, contact_time, timestep, segments)
         lo, hi = (zeta, hi) if e > restitution else (lo, zeta)
     return (lo + hi) / 2
 
@@ -156,7 +174,7 @@ def _model_xml(scene_config: SceneConfig, contact: ContactConfig, tc: float, zet
   <worldbody>
     <body name="bat" gravcomp="1">
       <freejoint name="bat"/>
-      <inertial pos="0 0 0" mass="10" diaginertia="0.05 0.05 0.1"/>
+      <inertial pos="0 0 0" mass="10" diaginertia="0.1 0.1 0.1"/>
       {"".join(capsules)}
     </body>
     <body name="ball">
@@ -178,7 +196,8 @@ class Recording:
     bat_position: np.ndarray  #: [S, 3] torus centre
     bat_rotation: np.ndarray  #: [S, 3, 3]
     contact: np.ndarray  #: [S] bool: ball and bat touch
-    bat_drift: np.ndarray  #: [S] m: the simulated bat's distance from its planned pose after each step
+    bat_drift: np.ndarray  #: [S] m: the simulated bat's distance from its planned position after each step
+    bat_rotation_drift: np.ndarray  #: [S] rad: the angle between its simulated and planned orientation then
 
 
 @dataclass
@@ -190,7 +209,7 @@ class SimulationResult:
     first_contact: np.ndarray  #: [N] s after t = 0
     impact_speed: np.ndarray  #: [N] m/s, ball relative to the bat at the contact point, first contact
     impact_normal_speed: np.ndarray  #: [N] m/s, its component along the contact normal
-    final_offset: np.ndarray  #: [N] m, ball centre to f(q_T) at the end of the hold
+    final_offset: np.ndarray  #: [N] m, ball centre to f(q_T) at the end of the hold, or when it left the seat
     contact_offset: np.ndarray  #: [N] m, ball centre's distance from the bat axis at first contact
     recordings: list[Recording | None] = field(default_factory=list)  #: with ``record=True`` (None: never near the bat)
 
@@ -251,7 +270,7 @@ class Outcome(NamedTuple):
     first_contact: float  #: s (0 if the ball never touched the bat)
     impact_speed: float  #: m/s, ball relative to the bat's contact point at first contact
     impact_normal_speed: float  #: m/s, its component along the contact normal
-    final_offset: float  #: m, ball centre to the resting seat at the end
+    final_offset: float  #: m, ball centre to the resting seat at the end (without a recording: when it left the seat)
     contact_offset: float  #: m, the ball centre's distance from the bat axis at first contact
     recording: Recording | None
 
@@ -282,15 +301,19 @@ def drive(
     d.time = times[0]
     first, speed, normal_speed, off_axis = None, 0.0, 0.0, 0.0
     rec_ball, rec_contact = np.empty((steps + 1, 3)), np.zeros(steps + 1, dtype=bool)
-    rec_drift = np.zeros(steps + 1)
+    rec_drift, rec_turn = np.zeros(steps + 1), np.zeros(steps + 1)
     end_step, last, seated = int(round((t_end - times[0]) / h)), steps, True
     for k in range(steps + 1):
         d.qpos[:7], d.qvel[:6] = bat_qpos[k], bat_qvel[k]
         rec_ball[k] = d.qpos[7:10]
         velocity = d.qvel[6:9].copy()
         mj.mj_step(m, d) if k < steps else mj.mj_forward(m, d)  # contacts of state k, then state k + 1
-        if k < steps:
-            rec_drift[k + 1] = np.linalg.norm(d.qpos[:3] - bat_pos[k + 1])  # did the bat reach its next pose?
+        if k < steps:  # did the bat reach its next pose?
+            rec_drift[k + 1] = np.linalg.norm(d.qpos[:3] - bat_pos[k + 1])
+            if record:
+                q_sim = d.qpos[3:7]
+                turn = Rotation.from_quat(q_sim, scalar_first=True).inv() * Rotation.from_matrix(bat_rot[k + 1])
+                rec_turn[k + 1] = turn.magnitude()
         rec_contact[k] = d.ncon > 0
         if rec_contact[k] and first is None:
             con = d.contact[0]
@@ -299,14 +322,17 @@ def drive(
             first, speed, normal_speed = times[k], float(np.linalg.norm(rel)), float(abs(rel @ con.frame[:3]))
             r, axis = rec_ball[k] - bat_pos[k], bat_rot[k][:, 2]
             off_axis = float(np.linalg.norm(r - (r @ axis) * axis))
-        if k >= end_step and np.linalg.norm(rec_ball[k] - seat) > c.seat_tolerance:
-            seated, last = False, k  # out of the bat after t_end: the verdict is known
-            break
+        if seated and k >= end_step and np.linalg.norm(rec_ball[k] - seat) > c.seat_tolerance:
+            seated = False  # out of the bat after t_end: the verdict is known
+            if not record:  # a recording goes on to show where the ball goes
+                last = k
+                break
     n = last + 1
     rest = float(np.linalg.norm(d.qvel[6:9])) <= c.rest_speed
     verdict = MISSED if first is None else CAUGHT if seated and rest else BOUNCED
     recording = (
-        Recording(times[:n], rec_ball[:n], bat_pos[:n], bat_rot[:n], rec_contact[:n], rec_drift[:n]) if record else None
+        Recording(times[:n], rec_ball[:n], bat_pos[:n], bat_rot[:n], rec_contact[:n], rec_drift[:n], rec_turn[:n])
+        if record else None
     )
     offset = float(np.linalg.norm(rec_ball[last] - seat))
     return Outcome(verdict, float(first or 0.0), speed, normal_speed, offset, off_axis, recording)
@@ -336,14 +362,16 @@ def simulate_one(
 def simulate(
     plan: Plan,
     contact: ContactConfig = ContactConfig(),
-    scene_config: SceneConfig = SceneConfig(),
+    scene_config: SceneConfig | None = None,
     record: bool = False,
     workers: int = 0,
 ) -> SimulationResult:
     """Simulate every throw of a :class:`~bandprec_catching.planner.Plan` (its ``p0``, ``v0``, ``q``).
 
+    ``scene_config``: the simulated geometry (default: the plan's own, ``plan.scene``).
     ``workers`` > 1 splits the throws over that many processes (same results, in the Plan's order).
     """
+    scene_config = plan.scene if scene_config is None else scene_config
     n = len(plan.q)
     if workers > 1 and n > 1:
         return _simulate_in_parallel(plan, contact, scene_config, record, workers)
@@ -400,17 +428,20 @@ def _simulate_job(job: tuple[Plan, ContactConfig, SceneConfig, bool]) -> Simulat
     return simulate(plan, contact, scene_config, record)
 
 
-def _drop(model, speed: float) -> float:
-    """Rebound/impact speed of the ball dropped straight onto the top of capsule 0 of a static, level bat (no gravity)."""
+def _drop(model, speed: float, phase: float = 0.0) -> float:
+    """Rebound/impact speed of the ball dropped straight onto the top of capsule 0 of a static, level bat
+    (no gravity); the first contact falls ``phase`` of a physics step after a step begins."""
     mj = _mujoco()
     d = mj.MjData(model)
     mj.mj_forward(model, d)
+    h = model.opt.timestep
     geom = model.geom("bat0").id
     top = d.geom_xpos[geom] + np.array([0.0, 0.0, model.geom_size[geom][0]])
-    d.qpos[7:10] = top + np.array([0.0, 0.0, model.geom_size[model.geom("ball").id][0] + 0.001])
+    gap = speed * h * (4 + phase)
+    d.qpos[7:10] = top + np.array([0.0, 0.0, model.geom_size[model.geom("ball").id][0] + gap])
     d.qvel[8] = -speed
     model.opt.gravity[:] = 0.0
-    for _ in range(int(0.05 / model.opt.timestep)):
+    for _ in range(int(0.05 / h)):
         d.qpos[:7], d.qvel[:6] = (0, 0, 0, 1, 0, 0, 0), 0.0
         mj.mj_step(model, d)
         if d.ncon == 0 and d.qvel[8] > 0:
@@ -418,11 +449,13 @@ def _drop(model, speed: float) -> float:
     return 0.0
 
 
-def _rebound(tc: float, zeta: float, timestep: float, segments: int) -> float:
-    contact = ContactConfig(timestep=timestep, segments=segments)
-    return _drop(_model_xml(SceneConfig(), contact, tc, zeta), 2.0)
+def _rebound(tc: float, zeta: float, contact_time: float, timestep: float, segments: int) -> float:
+    """The mean rebound over the first-contact phases at 2 m/s."""
+    contact = ContactConfig(restitution=0.5, contact_time=contact_time, timestep=timestep, segments=segments)
+    return float(np.mean([_drop(_model_xml(SceneConfig(), contact, tc, zeta), 2.0, f) for f in _PHASES]))
 
 
 def measure_restitution(contact: ContactConfig = ContactConfig(), speed: float = 2.0) -> float:
-    """Rebound/impact speed of the ball dropped straight onto the top of one capsule of a static, level bat."""
-    return _drop(contact_model(SceneConfig(), contact), speed)
+    """Rebound/impact speed of the ball dropped straight onto one capsule of a static, level bat,
+    averaged over where within a physics step the contact begins."""
+    return float(np.mean([_drop(contact_model(SceneConfig(), contact), speed, f) for f in _PHASES]))
