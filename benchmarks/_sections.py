@@ -16,7 +16,8 @@ def write_section(path: str | Path, name: str, body: str, title: str = "") -> st
     page = path.read_text() if path.exists() else (f"{title}\n\n" if title else "")
     if begin in page and end in page:
         head, rest = page.split(begin, 1)
-        page = head + block + rest.split(end, 1)[1].lstrip("\n")
+        tail = rest.split(end, 1)[1].lstrip("\n")
+        page = head + block + ("\n" + tail if tail else "")
     else:
         page = page.rstrip("\n") + ("\n\n" if page.strip() else "") + block
     path.write_text(page)

@@ -101,7 +101,7 @@ def main() -> None:
                         help="another model (run directory or planner file) to evaluate on the same grid")
     parser.add_argument("--out", default="docs/results.md")
     args = parser.parse_args()
-    compare = [c.split("=", 1) for c in args.compare]
+    compare = [c.rsplit("=", 1) for c in args.compare]
     if any(len(c) != 2 for c in compare):
         parser.error("--compare takes LABEL=PATH")
     metrics, options, elapsed = evaluate(args.run_dir, args.grid)

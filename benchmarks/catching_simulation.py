@@ -96,8 +96,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", default="docs/results.md")
     parser.add_argument("--plot", default="docs/img/success_vs_error.png")
+    parser.add_argument("--section", default="simulation", help="the section of --out to write")
+    parser.add_argument("--rates-only", action="store_true", help="only the success-rate table (e.g. for more models)")
     args = parser.parse_args()
-    models = [m.split("=", 1) for m in args.model]
+    models = [m.rsplit("=", 1) for m in args.model]
     if any(len(m) != 2 for m in models):
         parser.error("--model takes LABEL=PATH")
     contact = sim.ContactConfig()
@@ -107,13 +109,14 @@ def main() -> None:
     started = time.perf_counter()
     scene0 = load(models[0][1]).task.scene
     lines = [
-        "## Does the ball stay in the bat? (MuJoCo contact simulation)",
+        "### Success rates of more models" if args.rates_only else "## Does the ball stay in the bat? (MuJoCo contact simulation)",
         "",
         "Regenerate with",
         "",
         "    .venv/bin/python benchmarks/catching_simulation.py " + " ".join(f'--model "{m}"' for m in args.model)
         + f" --throws {args.throws} --grid-states {args.grid_states} --sweep-throws {args.sweep_throws}"
-        + f" --sweep-models {args.sweep_models} --workers {args.workers} --out {args.out} --plot {args.plot}",
+        + f" --sweep-models {args.sweep_models} --workers {args.workers} --out {args.out} --plot {args.plot}"
+        + (f" --section {args.section}" if args.section != "simulation" else "") + (" --rates-only" if args.rates_only else ""),
         "",
         "Each plan is executed in MuJoCo (`bandprec_catching.simulate`, docs/simulation.md): the bat, a ring of "
         f"{contact.segments} capsules, follows the plan's forward kinematics, the ball is a free sphere (r = "
@@ -144,6 +147,11 @@ def main() -> None:
                     t = result.touched
                     impact = f"{result.impact_speed[t].mean():.2f} | {result.impact_normal_speed[t].mean():.2f}"
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {impact} |")
+    if args.rates_only:
+        text = "\n".join(lines)
+        write_section(args.out, args.section, text, title="# Catching: results")
+        print(text)
+        return
 
     lines += ["", f"### Against the restitution (refined plans, the first {args.sweep_throws} random throws)", ""]
     lines += ["| model | " + " | ".join(f"e = {e}" for e in RESTITUTIONS) + " |", "|---|" + "---|" * len(RESTITUTIONS)]
@@ -205,7 +213,8 @@ def main() -> None:
             centres = [(bins[b] + min(bins[b + 1], 40)) / 2 for b in range(len(bins) - 1)]
             ax.plot(centres, 100 * np.array(rate), marker="o", label=f"restitution {e}")
     axes[0].set(xlabel="catch-position error ‖f(q(t_catch)) − p_catch‖ (mm)", ylabel="caught (%)",
-                title=f"{label0}: success against the planned error")
+                title="success against the planned catch error")
+    fig.suptitle(label0, fontsize=10)
     axes[1].set(xlabel="ball centre's distance from the bat axis at first contact (mm)", ylabel="caught (%)",
                 title="… against the simulated off-axis distance")
     for ax in axes:
@@ -218,17 +227,17 @@ def main() -> None:
         "",
         f"![success against the error]({os.path.relpath(args.plot, Path(args.out).parent)})",
         "",
-        f"Binned over the first {args.sweep_throws} refined random throws of {label0} that touched the bat (bins "
-        f"with ≥ 5 throws). "
-        f"At the default contact, {pct(np.mean(full.verdict[idx == 0] == sim.CAUGHT))} of the "
-        f"{int((idx == 0).sum())} throws whose ball met the bat within 3 mm of its axis were caught, "
+        f"The plot bins the first {args.sweep_throws} refined random throws of {label0} that touched the bat "
+        f"(bins with ≥ 5 throws). Of all {len(full.verdict)} at the default contact, "
+        f"{pct(np.mean(full.verdict[idx == 0] == sim.CAUGHT))} of the "
+        f"{int((idx == 0).sum())} whose ball met the bat within 3 mm of its axis were caught, "
         f"{pct(np.mean(full.verdict[idx == 1] == sim.CAUGHT))} of the {int((idx == 1).sum())} others.",
         "",
         f"Simulation took {time.perf_counter() - started:.0f} s in all on {platform.machine()} "
         f"({os.cpu_count()} cores, {args.workers} worker processes).",
     ]
     text = "\n".join(lines)
-    write_section(args.out, "simulation", text, title="# Catching: results")
+    write_section(args.out, args.section, text, title="# Catching: results")
     print(text)
 
 

@@ -184,8 +184,9 @@ def save_atomic(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: Path) -> dict[str, Any]:
+def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Load a checkpoint or model file safely (``weights_only=True``)."""
+    path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"no such file: {path}")
     try:
