@@ -21,11 +21,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import sys  # noqa: E402
 
-import torch  # noqa: E402, F401
 from bandprec_catching import Catching  # noqa: E402
 from bandprec_catching.planner import Catcher  # noqa: E402
 
-from bandprec.train import load_run  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402
@@ -69,16 +67,8 @@ COMPARED = (
 )
 
 
-def load(path: str) -> Catcher:
-    """A run directory (its final model, else its last checkpoint) or a planner file."""
-    if Path(path).is_dir():
-        _config, task, model = load_run(path)
-        return Catcher(task, model)
-    return Catcher.load(path)
-
-
 def evaluate(path: str, grid: list[int]) -> tuple[dict[str, float], dict, float]:
-    catcher = load(path)
+    catcher = Catcher.load(path)
     task = Catching(**{**catcher.task.options, "test_grid": grid})
     t0 = time.perf_counter()
     metrics = task.evaluate(catcher.model, task.test_inputs())

@@ -27,10 +27,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from bandprec_catching import Catching, SceneConfig, sample_throws  # noqa: E402
 from bandprec_catching import simulation as sim  # noqa: E402
+from bandprec_catching.evaluation import catch_error  # noqa: E402
 from bandprec_catching.planner import Catcher, Plan  # noqa: E402
 
 from bandprec.plots import pyplot, save_figure  # noqa: E402
-from bandprec.train import load_run  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402
@@ -39,24 +39,6 @@ RESTITUTIONS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)  # below ≈ 0.023 the default co
 FRICTIONS = (0.2, 0.5, 1.0)
 RADII = (0.035, 0.0375, 0.04, 0.0425, 0.045)
 GRID = [10, 10, 5, 10, 5, 2]
-
-
-def load(path: str) -> Catcher:
-    """A run directory (its final model, else its last checkpoint) or a planner file."""
-    if Path(path).is_dir():
-        _config, task, model = load_run(path)
-        return Catcher(task, model)
-    return Catcher.load(path)
-
-
-def catch_errors(catcher: Catcher, plan: Plan) -> np.ndarray:
-    """‖f(q(t_catch)) − p_catch‖ of each planned throw, mm."""
-    from bandprec_catching.loss import at_time
-
-    qc, _ = at_time(torch.from_numpy(plan.q), torch.from_numpy(plan.q_start)[None].expand(len(plan.q), -1),
-                    torch.from_numpy(plan.t_catch), plan.dt)
-    f = catcher.task.kinematics.position(qc, catcher.task.frame).numpy()
-    return np.linalg.norm(f - plan.p_catch, axis=1) * 1e3
 
 
 def bat_speeds(catcher: Catcher, plan: Plan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -107,7 +89,7 @@ def main() -> None:
     grid = Catching(test_grid=GRID).test_inputs().numpy()
     grid = grid[:: max(1, len(grid) // args.grid_states)][: args.grid_states]
     started = time.perf_counter()
-    scene0 = load(models[0][1]).task.scene
+    scene0 = Catcher.load(models[0][1]).task.scene
     lines = [
         "### Success rates of more models" if args.rates_only else "## Does the ball stay in the bat? (MuJoCo contact simulation)",
         "",
@@ -134,7 +116,7 @@ def main() -> None:
     ]
     main_plans: dict[str, tuple[Catcher, Plan, sim.SimulationResult]] = {}
     for n, (label, path) in enumerate(models):
-        catcher = load(path)
+        catcher = Catcher.load(path)
         cells, impact = [], ""
         for states, key in ((throws, "random"), (grid, "grid")):
             for refine in (False, True):
@@ -198,7 +180,7 @@ def main() -> None:
     ]
 
     # success against the catch-position error and the off-axis distance at first contact
-    errors = catch_errors(catcher, plan)
+    errors = catch_error(catcher.task, plan.trajectory()).numpy() * 1e3
     bins = np.array([0, 2, 4, 6, 8, 10, 15, 20, 30, 1e9])
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))

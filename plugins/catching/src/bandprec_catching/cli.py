@@ -99,8 +99,6 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import torch
-
     import bandprec
 
     from .evaluation import catch_error
@@ -111,10 +109,7 @@ def _run(args: argparse.Namespace) -> int:
     if not plan.ok[0]:
         print("this throw cannot be served: the ball never crosses z = 0 or lies far outside the trained range")
         return 1
-    traj = bandprec.Trajectory(
-        torch.from_numpy(plan.q), torch.from_numpy(plan.q_start[None]),
-        {"t_catch": torch.from_numpy(plan.t_catch), "p_catch": torch.from_numpy(plan.p_catch)},
-    )
+    traj = plan.trajectory()
     error = float(catch_error(catcher.task, traj)[0]) * 1e3
     torque, velocity = bandprec.metrics.limit_ratios(catcher.task.robot, plan.dt, traj.q, traj.q_start)
     print(f"catch at t = {plan.t_catch[0]:.3f} s, ball at {np.round(plan.p_catch[0], 3).tolist()} m "

@@ -32,10 +32,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         plan = catcher.plan(throws[:, :3], throws[:, 3:], refine=refine)
         elapsed = time.perf_counter() - t0
-        traj = bandprec.Trajectory(
-            torch.from_numpy(plan.q), torch.from_numpy(plan.q_start).expand(len(plan.q), -1),
-            {"t_catch": torch.from_numpy(plan.t_catch), "p_catch": torch.from_numpy(plan.p_catch)},
-        )
+        traj = plan.trajectory()
         err = catch_error(catcher.task, traj).numpy()[plan.ok] * 1e3
         label = "catch error, refined (mm)" if refine else "catch error (mm)"
         print(f"{label:28s} {err.mean():9.2f} {np.percentile(err, 95):9.2f} {err.max():9.2f}")

@@ -24,6 +24,7 @@ from bandprec.plots import pyplot, save_figure
 
 from .ball import GRAVITY, flight
 from .scene import BAT_FRAME, BALL_FRAME, SceneConfig, robot, scene
+from .simulation import joint_path
 
 if TYPE_CHECKING:
     from .planner import Plan
@@ -200,14 +201,10 @@ def animate(
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     skeleton = _Skeleton(scene_config or plan.scene)
-    knots = _knot_path(plan, i)
-    end = len(knots) - 1
+    end = plan.q.shape[1]  # T
     t_last = recording.time[-1] if recording is not None else end * plan.dt
     times = np.arange(0.0, t_last + 1e-9, every * plan.dt)
-    s = np.clip(times / plan.dt, 0, end)
-    k0 = np.minimum(np.floor(s).astype(int), end - 1)
-    q_t = knots[k0] + (s - k0)[:, None] * (knots[k0 + 1] - knots[k0])
-    frames = [skeleton(q) for q in q_t]
+    frames = [skeleton(q) for q in joint_path(plan.q[i], plan.q_start, plan.dt, times)]
     ball = _ball_path(plan, i, recording, times, np.array([f[2] for f in frames]))
     fig = plt.figure(figsize=(6, 5.5))
     ax = fig.add_subplot(projection="3d")

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bandprec import Trajectory
 from bandprec.train import CheckpointError, load_checkpoint, save_atomic
 
 from .evaluation import refine
@@ -40,6 +41,13 @@ class Plan:
     dt: float = 0.008
     scene: SceneConfig = SceneConfig()  #: the geometry the model was trained for (mount, bat, ball)
 
+    def trajectory(self) -> Trajectory:
+        """The plan as a :class:`bandprec.Trajectory` (q, q_start per throw, t_catch and p_catch in ``extras``)."""
+        return Trajectory(
+            torch.from_numpy(self.q), torch.from_numpy(self.q_start).expand(len(self.q), -1),
+            {"t_catch": torch.from_numpy(self.t_catch), "p_catch": torch.from_numpy(self.p_catch)},
+        )
+
 
 class Catcher:
     """A trained catching model with its task (scene, kinematics)."""
@@ -50,15 +58,19 @@ class Catcher:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None = None) -> Catcher:
-        """Load an exported model (see :func:`export`); no path: the model shipped with the package."""
+        """Load an exported model (see :func:`export`) or a run directory (its ``config.json`` and final
+        model, else its last checkpoint); no path: the model shipped with the package."""
         if path is None:
             ref = resources.files("bandprec_catching").joinpath(SHIPPED_MODEL)
             if not ref.is_file():
                 raise CheckpointError("this installation ships no trained catching model")
             path = Path(str(ref))
         path = Path(path)
-        if path.is_dir():  # a run directory
-            path = path / "model.pt"
+        if path.is_dir():
+            from bandprec.train import load_run
+
+            _config, task, model = load_run(path)
+            return cls(task, model)
         data = load_checkpoint(path)
         task = Catching(**data.get("task_options", {}))
         model = task.build_model()

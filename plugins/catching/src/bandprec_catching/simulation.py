@@ -53,6 +53,7 @@ __all__ = [
     "Simulator",
     "contact_model",
     "drive",
+    "joint_path",
     "measure_restitution",
     "simulate",
     "simulate_one",
@@ -254,7 +255,7 @@ class Simulator:
         return pos, rot, seat
 
 
-def _joint_path(q: np.ndarray, q_start: np.ndarray, dt: float, times: np.ndarray) -> np.ndarray:
+def joint_path(q: np.ndarray, q_start: np.ndarray, dt: float, times: np.ndarray) -> np.ndarray:
     """q(t) of a velocity-commanded execution: linear between knots (eq. 4), at rest before 0 and after T."""
     knots = np.concatenate([q_start[None], q], axis=0)  # knots 0..T
     s = np.clip(times / dt, 0.0, len(q))
@@ -346,7 +347,7 @@ def simulate_one(
     t_end = len(q) * dt
     # start 50 ms before the ball first comes within `approach` of the bat (checked at the knots)
     knot_times = np.arange(len(q) + 1) * dt
-    bat_knots, _, _ = sim.poses(_joint_path(q, q_start, dt, knot_times))
+    bat_knots, _, _ = sim.poses(joint_path(q, q_start, dt, knot_times))
     ball_knots = flight(torch.from_numpy(p0)[None], torch.from_numpy(v0)[None], torch.from_numpy(knot_times))[0].numpy()
     near = np.nonzero(np.linalg.norm(ball_knots - bat_knots, axis=1) < c.approach)[0]
     seat = sim.poses(q[-1:])[2][0]
@@ -354,7 +355,7 @@ def simulate_one(
         return Outcome(MISSED, 0.0, 0.0, 0.0, float(np.linalg.norm(ball_knots[-1] - seat)), 0.0, None)
     t0 = max(0.0, knot_times[near[0]] - 0.05)
     times = t0 + c.timestep * np.arange(int(math.ceil((t_end + c.hold - t0) / c.timestep)) + 1)
-    bat_pos, bat_rot, _ = sim.poses(_joint_path(q, q_start, dt, times))
+    bat_pos, bat_rot, _ = sim.poses(joint_path(q, q_start, dt, times))
     pb, vb = flight(torch.from_numpy(p0), torch.from_numpy(v0), torch.tensor(t0, dtype=torch.float64))
     return drive(sim, times, bat_pos, bat_rot, pb.numpy(), vb.numpy(), t_end, seat, record)
 
