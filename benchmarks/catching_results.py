@@ -28,33 +28,31 @@ from bandprec_catching.planner import Catcher  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402
 
-PAPER = {
-    "test_loss_mean": "10.92",
-    "torque_limit_exceeded": "0",
-    "velocity_limit_exceeded": "0",
-    "catch_error_mean_mm": "17.3",
-    "catch_error_refined1_mean_mm": "10.5",
-    "inference_single_ms": "≈ 2 (TensorFlow, notebook CPU, with refinement)",
-    "collisions": "not reported",
-}
-LABELS = {
-    "throws": "test states",
+#: Rows of the main table: a figure for the network's plan, after the paper's refinement, after ours.
+FIGURES = {
     "test_loss_mean": "mean test loss (α_ṗ = α_b = 10)",
     "torque_limit_exceeded": "trajectories over a torque limit",
     "velocity_limit_exceeded": "trajectories over a velocity limit",
     "catch_error_mean_mm": "catch-position error, mean (mm)",
     "catch_error_p95_mm": "catch-position error, 95th percentile (mm)",
-    "catch_error_refined1_mean_mm": "… after one refinement, mean (mm)",
-    "catch_error_refined1_p95_mm": "… after one refinement, p95 (mm)",
-    "catch_error_refined2_mean_mm": "… after two refinements, mean (mm)",
-    "catch_error_refined2_p95_mm": "… after two refinements, p95 (mm)",
-    "catch_error_refined3_mean_mm": "… after three refinements, mean (mm)",
-    "catch_error_refined3_p95_mm": "… after three refinements, p95 (mm)",
+    "catch_error_max_mm": "catch-position error, max (mm)",
     "collisions": "trajectories with a self- or mount collision",
     "collisions_with_mount": "… of which the first colliding knot touches the mount",
-    "collision_check_every_knots": "collision check: every n-th knot (and the last)",
-    "inference_single_ms": "inference per ball incl. one refinement, single ball (ms)",
-    "inference_batched_ms_per_ball": "inference per ball incl. one refinement, batch of 256 (ms)",
+}
+#: The paper's figure for each row: (without refinement, with the paper's).
+PAPER = {
+    "test_loss_mean": ("10.92", ""),
+    "torque_limit_exceeded": ("0", ""),
+    "velocity_limit_exceeded": ("0", ""),
+    "catch_error_mean_mm": ("17.3", "10.5"),
+    "collisions": ("not reported", ""),
+}
+PLANS = (("", "network's plan"), ("network_", "the paper's refinement (1 pass)"), ("kinematic_", "our refinement (kinematic)"))
+TIMING = {
+    "kinematic_inference_single_ms": "one ball, our refinement (ms)",
+    "network_inference_single_ms": "one ball, the paper's refinement (ms)",
+    "kinematic_inference_batched_ms_per_ball": "batch of 256, our refinement (ms per ball)",
+    "network_inference_batched_ms_per_ball": "batch of 256, the paper's refinement (ms per ball)",
 }
 
 
@@ -62,8 +60,9 @@ LABELS = {
 PAPER_ABLATION_LOSS = {"fixed_catch_time": "11.17", "learn_start": "10.96"}
 COMPARED = (
     ("test_loss_mean", "mean test loss"), ("torque_limit_exceeded", "over τ*"), ("velocity_limit_exceeded", "over q̇*"),
-    ("catch_error_mean_mm", "catch error (mm)"), ("catch_error_refined1_mean_mm", "refined (mm)"),
-    ("collisions", "collisions"),
+    ("catch_error_mean_mm", "catch error (mm)"), ("network_catch_error_mean_mm", "paper's refinement (mm)"),
+    ("kinematic_catch_error_mean_mm", "our refinement (mm)"), ("kinematic_velocity_limit_exceeded", "over q̇*, ours refined"),
+    ("collisions", "collisions"), ("kinematic_collisions", "collisions, ours refined"),
 )
 
 
@@ -99,8 +98,17 @@ def main() -> None:
     config_path = Path(args.run_dir) / "config.json"
     config = json.loads(config_path.read_text()) if config_path.is_file() else {}
     rows = "\n".join(
-        f"| {LABELS.get(k, k)} | {v:.6g} | {PAPER.get(k, '')} |" for k, v in metrics.items()
+        f"| {label} | " + " | ".join(f"{metrics[p + key]:.6g}" if p + key in metrics else "" for p, _ in PLANS)
+        + " | " + " / ".join(x for x in PAPER.get(key, ("",)) if x) + " |"
+        for key, label in FIGURES.items()
     )
+    passes = [k for k in (2, 3) if f"network{k}_catch_error_mean_mm" in metrics]
+    rows_passes = "\n".join(
+        f"| {k} | {metrics[f'network{k}_catch_error_mean_mm']:.4g} | {metrics[f'network{k}_catch_error_p95_mm']:.4g} |"
+        for k in passes
+    )
+    timing = "\n".join(f"| {label} | {metrics[key]:.3g} |" for key, label in TIMING.items() if key in metrics)
+    plan_names = " | ".join(name for _, name in PLANS)
     others = []
     for label, path in compare:
         m, o, t = evaluate(path, args.grid)
@@ -125,21 +133,39 @@ Test set: a regular grid of {' × '.join(map(str, args.grid))} = {throws} target
 [0.8, 1.2] × [0, 0.6] × [−0.1, 0.2] m × [−3.7, −2.7] × [−0.5, 0.5] × [−4.1, −3.9] m/s, traced
 back 1 s (Sec. 5.4). Evaluation took {elapsed:.0f} s per model on {platform.machine()} ({os.cpu_count()} cores).
 
-| figure | this model | paper (Sec. 5.5) |
-|---|---|---|
+| figure | {plan_names} | paper (Sec. 5.5): plain / refined |
+|---|---|---|---|---|
 {rows}
 
-The refinement is the paper's a-posteriori step (ask the network for 2p_catch − f(q(t_catch)))
-applied once, and iterated (each further step adds the remaining error again). Collisions
-are checked on the URDF's collision meshes plus a mount column (Pinocchio + coal, pairs
-on adjacent joints left out) at every {int(metrics.get('collision_check_every_knots', 0))}th knot and the last.
+The paper's refinement (Sec. 5.5) asks the network again, for the catch position
+2p_catch − f(q(t_catch)). Ours (`bandprec_catching.refinement`, the planner's default) moves
+the catch configuration by the smallest joint step that puts the ball centre f(q) exactly on
+p_catch and keeps the bat axis, and ramps the step in from the start with a quintic (the
+start stays at rest, the tail after the catch is shifted rigidly). Collisions are checked on
+the URDF's collision meshes plus a mount column (Pinocchio + coal, pairs on adjacent joints
+left out) at every {int(metrics.get('collision_check_every_knots', 0))}th knot and the last.
+
+The paper's refinement iterated (each pass adds the remaining error again):
+
+| passes | mean (mm) | p95 (mm) |
+|---|---|---|
+| 1 | {metrics['network_catch_error_mean_mm']:.4g} | {metrics['network_catch_error_p95_mm']:.4g} |
+{rows_passes}
+
+Inference time including the refinement, on one core (`OMP_WAIT_POLICY=PASSIVE`; the paper:
+≈ 2 ms per ball with its refinement, TensorFlow on a notebook CPU):
+
+| case | time |
+|---|---|
+{timing}
 
 ### Recipes and ablations on the same grid
 
 {chr(10).join(table)}
 
-"Over τ*" and "over q̇*" count trajectories that exceed a limit anywhere; "refined" is after
-one refinement; the paper reports no violations for its model and its ablations.
+"Over τ*" and "over q̇*" count trajectories that exceed a limit anywhere (the network's plans
+unless the column says otherwise); the refinements are one pass of the paper's and ours; the
+paper reports no violations for its model and its ablations.
 """
     write_section(args.out, "grid", text, title="# Catching: results")
     print(text)

@@ -6,7 +6,8 @@ r"""Physics-checked catch success (MuJoCo) of catching models: the "simulation" 
 
 For every model: the success rate over ``--throws`` random throws from the training
 distribution (seed 0) and over ``--grid-states`` states of the 50 000-state test grid, each
-without and with the a-posteriori refinement, at the default contact (ContactConfig()).
+without refinement, with the paper's and with ours (the planner's default; the sweeps use
+ours), at the default contact (ContactConfig()).
 For the first ``--sweep-models`` models: the rate against the restitution; for the first:
 against friction and ball radius, and a plot of success against the catch-position error.
 """
@@ -39,6 +40,7 @@ RESTITUTIONS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)  # below ≈ 0.023 the default co
 FRICTIONS = (0.2, 0.5, 1.0)
 RADII = (0.035, 0.0375, 0.04, 0.0425, 0.045)
 GRID = [10, 10, 5, 10, 5, 2]
+METHODS = ("none", "network", "kinematic")  # no refinement, the paper's, ours (the planner's default)
 
 
 def bat_speeds(catcher: Catcher, plan: Plan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -111,20 +113,24 @@ def main() -> None:
         f"### Success rate, default contact ({args.throws} random throws from the training distribution, seed 0; "
         f"{len(grid)} states of the 50 000-state test grid, every {max(1, 50000 // args.grid_states)}th)",
         "",
-        "| model | random, raw | random, refined | grid, raw | grid, refined | impact speed (m/s), refined random | normal part |",
-        "|---|---|---|---|---|---|---|",
+        "| model | random, raw | random, paper's refinement | random, ours | grid, raw | grid, paper's | grid, ours "
+        "| impact speed (m/s), random, ours | normal part |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     main_plans: dict[str, tuple[Catcher, Plan, sim.SimulationResult]] = {}
+    by_method: dict[str, tuple[Plan, sim.SimulationResult]] = {}  # the first model's random throws
     for n, (label, path) in enumerate(models):
         catcher = Catcher.load(path)
         cells, impact = [], ""
         for states, key in ((throws, "random"), (grid, "grid")):
-            for refine in (False, True):
-                plan = catcher.plan(states[:, :3], states[:, 3:], refine=refine)
+            for method in METHODS:
+                plan = catcher.plan(states[:, :3], states[:, 3:], refine=method)
                 result, seconds = run(plan, contact, args.workers)
-                print(f"{label} {key} refine={refine}: {pct(result.success_rate)} {result.counts()} ({seconds:.0f} s)", flush=True)
+                print(f"{label} {key} refine={method}: {pct(result.success_rate)} {result.counts()} ({seconds:.0f} s)", flush=True)
                 cells.append(f"{pct(result.success_rate)} ({result.served} served)")
-                if key == "random" and refine:
+                if key == "random" and n == 0:
+                    by_method[method] = (plan, result)
+                if key == "random" and method == "kinematic":
                     main_plans[label] = (catcher, plan, result)
                     t = result.touched
                     impact = f"{result.impact_speed[t].mean():.2f} | {result.impact_normal_speed[t].mean():.2f}"
@@ -135,7 +141,7 @@ def main() -> None:
         print(text)
         return
 
-    lines += ["", f"### Against the restitution (refined plans, the first {args.sweep_throws} random throws)", ""]
+    lines += ["", f"### Against the restitution (plans with our refinement, the first {args.sweep_throws} random throws)", ""]
     lines += ["| model | " + " | ".join(f"e = {e}" for e in RESTITUTIONS) + " |", "|---|" + "---|" * len(RESTITUTIONS)]
     by_e: dict[float, sim.SimulationResult] = {}
     for label, _path in models[: args.sweep_models]:
@@ -153,7 +159,7 @@ def main() -> None:
     label0 = models[0][0]
     catcher, plan, full = main_plans[label0]
     sub = sim.subset(plan, np.arange(min(args.sweep_throws, len(plan.q))))
-    lines += ["", f"### Against friction and ball radius ({label0}, refined, first {args.sweep_throws} random throws, "
+    lines += ["", f"### Against friction and ball radius ({label0}, our refinement, first {args.sweep_throws} random throws, "
               f"restitution {contact.restitution})", "", "| setting | success |", "|---|---|"]
     for mu in FRICTIONS:
         result, _ = run(sub, dataclasses.replace(contact, friction=mu), args.workers)
@@ -167,7 +173,7 @@ def main() -> None:
     served = plan.ok
     lines += [
         "",
-        f"### Why the ball bounces out ({label0}, refined random throws)",
+        f"### Why the ball bounces out ({label0}, random throws, our refinement)",
         "",
         f"At the catch the ball moves at {speed[served].mean():.2f} m/s; the bat moves along the ball's velocity at "
         f"{along[served].mean():.2f} m/s (c_v = {catcher.task.options['velocity_factor']} asks for "
@@ -179,21 +185,24 @@ def main() -> None:
         f"{full.impact_normal_speed[full.touched].mean():.2f} m/s along the contact normals.",
     ]
 
-    # success against the catch-position error and the off-axis distance at first contact
-    errors = catch_error(catcher.task, plan.trajectory()).numpy() * 1e3
+    # success against the planned catch-position error (each refinement, default contact) and against
+    # the off-axis distance at first contact (ours, three restitutions)
     bins = np.array([0, 2, 4, 6, 8, 10, 15, 20, 30, 1e9])
+    centres = [(bins[b] + min(bins[b + 1], 40)) / 2 for b in range(len(bins) - 1)]
+
+    def binned(ax, x: np.ndarray, result: sim.SimulationResult, label: str) -> None:
+        idx = np.where(result.touched, np.digitize(x, bins) - 1, -1)  # served throws whose ball met the bat
+        rate = [np.mean(result.verdict[idx == b] == sim.CAUGHT) if (idx == b).sum() >= 5 else np.nan for b in range(len(bins) - 1)]
+        ax.plot(centres, 100 * np.array(rate), marker="o", label=label)
+
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    names = {"none": "no refinement", "network": "the paper's refinement", "kinematic": "our refinement"}
+    for method, (p, result) in by_method.items():
+        binned(axes[0], catch_error(catcher.task, p.trajectory()).numpy() * 1e3, result, f"{names[method]} (e = {contact.restitution})")
     for e, result in sorted(by_e.items()):
-        if e not in (0.05, 0.1, 0.3):
-            continue
-        n = len(result.verdict)
-        touched = result.touched  # served throws whose ball met the bat
-        for ax, x in ((axes[0], errors[:n]), (axes[1], result.contact_offset * 1e3)):
-            idx = np.where(touched, np.digitize(x, bins) - 1, -1)
-            rate = [np.mean(result.verdict[idx == b] == sim.CAUGHT) if (idx == b).sum() >= 5 else np.nan for b in range(len(bins) - 1)]
-            centres = [(bins[b] + min(bins[b + 1], 40)) / 2 for b in range(len(bins) - 1)]
-            ax.plot(centres, 100 * np.array(rate), marker="o", label=f"restitution {e}")
+        if e in (0.05, 0.1, 0.3):
+            binned(axes[1], result.contact_offset * 1e3, result, f"restitution {e}")
     axes[0].set(xlabel="catch-position error ‖f(q(t_catch)) − p_catch‖ (mm)", ylabel="caught (%)",
                 title="success against the planned catch error")
     fig.suptitle(label0, fontsize=10)
@@ -209,8 +218,9 @@ def main() -> None:
         "",
         f"![success against the error]({os.path.relpath(args.plot, Path(args.out).parent)})",
         "",
-        f"The plot bins the first {args.sweep_throws} refined random throws of {label0} that touched the bat "
-        f"(bins with ≥ 5 throws). Of all {len(full.verdict)} at the default contact, "
+        f"The plot bins the random throws of {label0} that touched the bat (bins with ≥ 5 throws): on the left all "
+        f"{args.throws} for each refinement at the default contact, on the right the first {args.sweep_throws} (our "
+        f"refinement) at three restitutions. Of all {len(full.verdict)} at the default contact, "
         f"{pct(np.mean(full.verdict[idx == 0] == sim.CAUGHT))} of the "
         f"{int((idx == 0).sum())} whose ball met the bat within 3 mm of its axis were caught, "
         f"{pct(np.mean(full.verdict[idx == 1] == sim.CAUGHT))} of the {int((idx == 1).sum())} others.",

@@ -172,18 +172,26 @@ def test_blending_schedule_and_catch_time_learning_rate():
     model = task.build_model()
     groups = task.param_groups(model)
     opt = torch.optim.SGD(groups, lr=1.0)
-    assert task.weights(0)["velocity"] == 0.0 and opt.param_groups[1]["lr_scale"] == 0.0
+    by_name = {g["name"]: g for g in opt.param_groups}
+    assert [g["params"] for g in groups if g["name"] == "start"] == [[model.q0]] and by_name["start"]["lr_scale"] == 1.0
+    assert task.weights(0)["velocity"] == 0.0 and by_name["catch_time"]["lr_scale"] == 0.0
     task.after_step(1, {"position": 0.01}, opt)  # not yet close enough
     assert task.blend == 0.0
     for step in range(3):
         task.after_step(step + 2, {"position": 0.001}, opt)
     assert task.blend == pytest.approx(0.03)
     assert task.weights(5)["velocity"] == task.weights(5)["balance"] == pytest.approx(0.03)
-    assert opt.param_groups[1]["lr_scale"] == pytest.approx(0.003)
+    assert by_name["catch_time"]["lr_scale"] == pytest.approx(0.003)
     task.blend = 9.995
     task.after_step(10, {"position": 0.0}, opt)
     assert task.blend == 10.0  # capped at α_max
     assert task.test_weights()["velocity"] == task.test_weights()["balance"] == 10.0
+    slow = Catching(knots=8, start_lr_scale=0.1)
+    assert {g["name"]: g.get("lr_scale") for g in slow.param_groups(slow.build_model())}["start"] == 0.1
+    fixed = Catching(knots=8, learn_start=False)  # no start group when the start is not learned
+    assert [g["name"] for g in fixed.param_groups(fixed.build_model())] == ["trajectory", "catch_time"]
+    with pytest.raises(ValueError, match="start_lr_scale"):
+        Catching(knots=8, start_lr_scale=-1)
 
 
 def test_short_training_run_and_planner(tmp_path):
@@ -228,7 +236,9 @@ def test_shipped_model_and_catch_command():
     args = [exe, "catch", "--position", *map(str, p0), "--velocity", *map(str, v0)]
     proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert "catch at t = " in proc.stdout and "bat–ball distance" in proc.stdout
+    assert "catch at t = " in proc.stdout and "bat–ball distance at the catch: 0.0 mm" in proc.stdout  # our refinement
+    proc = subprocess.run(args + ["--refine", "newton"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "kinematic" in proc.stderr and "Traceback" not in proc.stderr
     proc = subprocess.run([exe, "catch", "--position", "1", "0", "-0.5", "--velocity", "0", "0", "-1"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1 and "cannot be served" in proc.stdout

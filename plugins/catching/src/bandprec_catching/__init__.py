@@ -2,6 +2,8 @@
 
 from .ball import base_time, flight, sample_throws
 from .networks import CatchingModel, CatchTimeNet, TrajectoryNet
+from .planner import Catcher, Plan
+from .refinement import kinematic_correction, network_refinement, refine
 from .scene import BALL_FRAME, SceneConfig, robot, scene
 from .simulation import ContactConfig, SimulationResult, simulate
 from .task import START, Catching
@@ -10,14 +12,19 @@ __all__ = [
     "BALL_FRAME",
     "START",
     "CatchTimeNet",
+    "Catcher",
     "Catching",
     "CatchingModel",
     "ContactConfig",
+    "Plan",
     "SceneConfig",
     "SimulationResult",
     "TrajectoryNet",
     "base_time",
     "flight",
+    "kinematic_correction",
+    "network_refinement",
+    "refine",
     "robot",
     "sample_throws",
     "scene",

@@ -18,10 +18,19 @@ def add(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--position", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"), help="ball position at t = 0 (m)")
     p.add_argument("--velocity", type=float, nargs=3, required=True, metavar=("VX", "VY", "VZ"), help="ball velocity at t = 0 (m/s)")
     p.add_argument("--model", help="model file or run directory (default: the shipped model)")
-    p.add_argument("--no-refine", action="store_true", help="skip the a-posteriori refinement (Sec. 5.5)")
+    _refine_arguments(p)
     p.add_argument("--plot", metavar="DIR", help="simulate the catch and write catch.png, joints.png and catch.gif to DIR")
     _contact_arguments(p)
     p.set_defaults(func=_run)
+
+
+def _refine_arguments(p: argparse.ArgumentParser) -> None:
+    from .refinement import METHODS
+
+    p.add_argument("--refine", choices=METHODS, default="kinematic",
+                   help="a-posteriori refinement (Sec. 5.5): ours (kinematic, the default), the paper's (network), "
+                   "both, or none")
+    p.add_argument("--no-refine", dest="refine", action="store_const", const="none", help="the same as --refine none")
 
 
 def _contact_arguments(p: argparse.ArgumentParser) -> None:
@@ -49,7 +58,7 @@ def add_simulate(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--throws", type=int, default=1000, help="number of throws (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random throws (default 0)")
     p.add_argument("--grid", action="store_true", help="every k-th state of the task's test grid instead of random throws")
-    p.add_argument("--no-refine", action="store_true", help="skip the a-posteriori refinement (Sec. 5.5)")
+    _refine_arguments(p)
     p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="processes (default: the cores, at most 4)")
     _contact_arguments(p)
@@ -75,7 +84,7 @@ def _simulate(args: argparse.Namespace) -> int:
     else:
         throws = sample_throws(args.throws, torch.Generator().manual_seed(args.seed))
     throws = throws.numpy()
-    plan = catcher.plan(throws[:, :3], throws[:, 3:], refine=not args.no_refine)
+    plan = catcher.plan(throws[:, :3], throws[:, 3:], refine=args.refine)
     result = simulate(plan, contact, workers=args.workers)
     counts = result.counts()
     touched = result.touched
@@ -85,7 +94,7 @@ def _simulate(args: argparse.Namespace) -> int:
         "impact_normal_speed_mean": float(result.impact_normal_speed[touched].mean()) if touched.any() else 0.0,
     }
     source = "test-grid states" if args.grid else f"random throws (seed {args.seed})"
-    print(f"{len(throws)} {source}, refinement {'off' if args.no_refine else 'on'}, "
+    print(f"{len(throws)} {source}, refinement {args.refine}, "
           f"restitution {contact.restitution}, friction {contact.friction}")
     print(f"caught {100 * result.success_rate:.1f} % of {result.served} served throws")
     for verdict, n in counts.items():
@@ -105,7 +114,7 @@ def _run(args: argparse.Namespace) -> int:
     from .planner import Catcher
 
     catcher = Catcher.load(args.model)
-    plan = catcher.plan(np.array([args.position]), np.array([args.velocity]), refine=not args.no_refine)
+    plan = catcher.plan(np.array([args.position]), np.array([args.velocity]), refine=args.refine)
     if not plan.ok[0]:
         print("this throw cannot be served: the ball never crosses z = 0 or lies far outside the trained range")
         return 1

@@ -103,17 +103,18 @@ class CatchingModel(nn.Module):
         self.to(torch.float64)
 
     def timing(self, throws: torch.Tensor) -> dict[str, torch.Tensor]:
-        """t_base (eq. 25), t_catch and the ball state then: the ``extras`` of :meth:`forward`."""
+        """t_base (eq. 25), t_catch and the ball state then: the ``extras`` of :meth:`forward`
+        (``input_z``: the largest |z-score| of the catch-time network's standardised inputs)."""
         p0, v0 = throws[:, :3], throws[:, 3:]
         t_base, ok = base_time(p0, v0)
-        if self.fixed_catch_time:
-            t_catch = t_base
-        else:
-            pb, vb = flight(p0, v0, t_base)
-            offset = self.catch_time(self.time_input(torch.cat([pb, vb, t_base[:, None]], 1)))
-            t_catch = t_base + OFFSET_SCALE * offset
+        pb, vb = flight(p0, v0, t_base)
+        inputs = self.time_input(torch.cat([pb, vb, t_base[:, None]], 1))
+        t_catch = t_base if self.fixed_catch_time else t_base + OFFSET_SCALE * self.catch_time(inputs)
         p_catch, v_catch = flight(p0, v0, t_catch)
-        return {"t_catch": t_catch, "t_base": t_base, "p_catch": p_catch, "v_catch": v_catch, "ok": ok}
+        return {
+            "t_catch": t_catch, "t_base": t_base, "p_catch": p_catch, "v_catch": v_catch, "ok": ok,
+            "input_z": inputs.detach().abs().amax(dim=1),
+        }
 
     def forward(
         self, throws: torch.Tensor, aim: torch.Tensor | None = None, timing: dict[str, torch.Tensor] | None = None

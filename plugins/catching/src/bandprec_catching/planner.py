@@ -13,7 +13,8 @@ import torch
 from bandprec import Trajectory
 from bandprec.train import CheckpointError, load_checkpoint, save_atomic
 
-from .evaluation import refine
+from .refinement import METHODS, Method
+from .refinement import refine as refine_plans
 from .scene import SceneConfig
 from .task import Catching
 
@@ -80,18 +81,19 @@ class Catcher:
             raise CheckpointError(f"{path} is not a catching model: {str(exc).splitlines()[0]}") from None
         return cls(task, model)
 
-    def _servable(self, throws: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
-        from .ball import base_time, flight
-
-        p0, v0 = throws[:, :3], throws[:, 3:]
-        tb, _ = base_time(p0, v0)
-        pb, vb = flight(p0, v0, tb)
-        z = self.model.time_input(torch.cat([pb, vb, tb[:, None]], 1)).abs().amax(dim=1)
-        return ok & (z <= MAX_Z_SCORE)
-
     @torch.no_grad()
-    def plan(self, p0: np.ndarray, v0: np.ndarray, refine: bool = True, iterations: int = 1) -> Plan:
-        """Plan catches for ``[N, 3]`` initial ball positions and velocities (at t = 0)."""
+    def plan(
+        self, p0: np.ndarray, v0: np.ndarray, refine: bool | Method = True, iterations: int = 1
+    ) -> Plan:
+        """Plan catches for ``[N, 3]`` initial ball positions and velocities (at t = 0).
+
+        ``refine``: the a-posteriori refinement (:mod:`bandprec_catching.refinement`): ``True``
+        (ours, ``"kinematic"``), ``False`` (``"none"``), ``"network"`` (the paper's, ``iterations``
+        passes) or ``"both"``.
+        """
+        method = ("kinematic" if refine else "none") if isinstance(refine, bool) else refine
+        if method not in METHODS:
+            raise ValueError(f"refine must be true, false or one of {METHODS}, got {refine!r}")
         p0 = np.atleast_2d(np.asarray(p0, dtype=np.float64))
         v0 = np.atleast_2d(np.asarray(v0, dtype=np.float64))
         if p0.ndim != 2 or p0.shape[1] != 3 or p0.shape != v0.shape or len(p0) == 0:
@@ -99,8 +101,8 @@ class Catcher:
         if not (np.isfinite(p0).all() and np.isfinite(v0).all()):
             raise ValueError("p0 and v0 must be finite")
         throws = torch.from_numpy(np.concatenate([p0, v0], axis=1))
-        traj = _refined(self.task, self.model, throws, iterations if refine else 0)
-        ok = self._servable(throws, traj.extras["ok"])
+        traj = refine_plans(self.task, self.model, throws, method, iterations)
+        ok = traj.extras["ok"] & (traj.extras["input_z"] <= MAX_Z_SCORE)
         rest = traj.q_start[:, None, :].expand_as(traj.q)
         q = torch.where(ok[:, None, None], traj.q, rest)
         zero = torch.zeros_like(traj.extras["t_catch"])
@@ -116,10 +118,6 @@ class Catcher:
             dt=self.task.dt,
             scene=self.task.scene,
         )
-
-
-def _refined(task: Catching, model: torch.nn.Module, throws: torch.Tensor, iterations: int):
-    return refine(task, model, throws, iterations)
 
 
 def export(run_dir: str | os.PathLike[str], path: str | os.PathLike[str]) -> None:

@@ -52,6 +52,7 @@ class Catching(Task):
         "mount_clearance": {"radius": 0.3, "height": 0.1, "frames": ["forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link"]},
         "fixed_catch_time": False,  # ablation: t_catch = t_base
         "learn_start": True,  # ablation: the start configuration stays at START
+        "start_lr_scale": 1.0,  # the start configuration's learning rate, relative to the networks'
         "test_grid": [5, 5, 4, 5, 4, 2],  # points per axis of the 6-D test grid (4000 states)
         # widen the training boxes by this fraction of their size on every side, so that the test grid's
         # faces lie inside the training distribution (docs/catching.md)
@@ -73,6 +74,9 @@ class Catching(Task):
         self.kinematics = Kinematics(self._robot)
         self.frame = self.kinematics.frame_id(BALL_FRAME)
         self.knots = int(self.options["knots"])
+        scale = self.options["start_lr_scale"]
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale >= 0:
+            raise ValueError(f"start_lr_scale must be a non-negative number, got {scale!r}")
         self.blend = 0.0
 
     @property
@@ -123,10 +127,16 @@ class Catching(Task):
         return w
 
     def param_groups(self, model: nn.Module) -> list[dict[str, Any]]:
+        """The trajectory network, the learnable start configuration (``start_lr_scale``) and the
+        catch-time network (held back by :meth:`after_step`)."""
         timing = list(model.catch_time.parameters())
-        ids = {id(p) for p in timing}
+        start = [model.q0] if isinstance(model.q0, nn.Parameter) else []
+        ids = {id(p) for p in timing + start}
         rest = [p for p in model.parameters() if id(p) not in ids]
-        return [{"params": rest, "name": "trajectory"}, {"params": timing, "name": "catch_time", "lr_scale": 0.0}]
+        groups = [{"params": rest, "name": "trajectory"}]
+        if start:
+            groups.append({"params": start, "name": "start", "lr_scale": float(self.options["start_lr_scale"])})
+        return groups + [{"params": timing, "name": "catch_time", "lr_scale": 0.0}]
 
     def after_step(self, step: int, terms: Mapping[str, float], optimizer: torch.optim.Optimizer) -> None:
         """Blend α_ṗ and α_b in (Sec. 5.4, erratum in DESIGN.md §3); the catch-time net's lr follows."""

@@ -1,0 +1,146 @@
+"""A-posteriori refinement of planned catches (Sec. 5.5), the paper's and a kinematic one.
+
+* ``"network"`` (the paper's): ask the trajectory network again, for the catch position
+  p_catch + (p_catch − f(q(t_catch))); iterated, each pass adds the remaining error again.
+* ``"kinematic"`` (ours): move the catch configuration by the smallest joint step Δ that
+  puts f exactly on p_catch and keeps the bat axis R_z where the network put it (Gauss–Newton
+  on the 5 constraints, minimum-norm steps). Δ enters the trajectory through a quintic ramp that is 0 at
+  the start and 1 from the knot before the catch on, so the start stays at rest, the
+  catch velocity q̇(t_catch) is unchanged and the balancing tail is shifted rigidly.
+* ``"both"``: one network pass, then the kinematic correction.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+import pinocchio as pin
+import torch
+from torch import nn
+
+from bandprec import Trajectory
+
+from .loss import at_time
+
+if TYPE_CHECKING:
+    from .task import Catching
+
+__all__ = ["METHODS", "Method", "kinematic_correction", "network_refinement", "refine"]
+
+Method = Literal["none", "network", "kinematic", "both"]
+METHODS: tuple[str, ...] = ("none", "network", "kinematic", "both")
+
+#: Batches up to this size run on one thread: their ops are too small to split, and idle
+#: OpenMP threads competing with other work on the machine cost milliseconds.
+SMALL_BATCH = 32
+
+
+@contextlib.contextmanager
+def _threads_for(batch: int) -> Iterator[None]:
+    threads = torch.get_num_threads()
+    if batch <= SMALL_BATCH and threads > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def network_refinement(task: Catching, model: nn.Module, throws: torch.Tensor, iterations: int = 1) -> Trajectory:
+    """The paper's refinement (Sec. 5.5), ``iterations`` times: the network is asked for
+    p_catch + Σ (p_catch − f(q(t_catch))) with the catch timing of the first pass."""
+    traj = model(throws)
+    aim = torch.zeros_like(throws[:, :3])
+    for _ in range(iterations):
+        qc, _ = at_time(traj.q, traj.q_start, traj.extras["t_catch"], task.dt)
+        aim = aim + traj.extras["p_catch"] - task.kinematics.position(qc, task.frame)
+        traj = model(throws, aim=aim, timing=traj.extras)
+    return traj
+
+
+def _ramp(u: np.ndarray) -> np.ndarray:
+    """The quintic smoothstep 10u³ − 15u⁴ + 6u⁵ on [0, 1] (zero velocity and acceleration at both ends)."""
+    u = np.clip(u, 0.0, 1.0)
+    return u**3 * (10.0 + u * (-15.0 + 6.0 * u))
+
+
+def _catch_steps(
+    model: pin.Model, data: pin.Data, frame: int, qc: np.ndarray, target: np.ndarray, iterations: int,
+    tolerance: float, damping: float,
+) -> np.ndarray:
+    """``[B, D]`` steps Δ with f(qc + Δ) = target and R_z(qc + Δ) = R_z(qc): Gauss–Newton with
+    damped minimum-norm steps on 5 constraints, the position and x·R_z = y·R_z = 0 for the bat's
+    x and y axes at qc (their linearisation: rotations about y and −x), until every residual is
+    below ``tolerance`` (m, rad) or after ``iterations`` steps."""
+    batch, dof = qc.shape
+    jac = np.empty((batch, 6, dof))
+    position, rotation = np.empty((batch, 3)), np.empty((batch, 3, 3))
+    a, b = np.empty((batch, 5, dof)), np.empty((batch, 5))
+
+    def linearise(q: np.ndarray) -> None:
+        for i in range(batch):
+            jac[i] = pin.computeFrameJacobian(model, data, q[i], frame, pin.LOCAL_WORLD_ALIGNED)  # updates oMf
+            placement = data.oMf[frame]
+            position[i], rotation[i] = placement.translation, placement.rotation
+
+    linearise(qc)
+    plane = rotation[:, :, :2].transpose(0, 2, 1).copy()  # the bat's x and y axes at qc: R_z stays orthogonal to both
+    tilt = np.stack([plane[:, 1], -plane[:, 0]], axis=1)  # d(x·z) = y·ω, d(y·z) = −x·ω
+    delta = np.zeros_like(qc)
+    for k in range(iterations + 1):
+        if k:
+            linearise(qc + delta)
+        b[:, :3] = target - position
+        b[:, 3:] = -(plane @ rotation[:, :, 2:])[:, :, 0]
+        if k == iterations or np.abs(b).max() < tolerance:
+            break
+        a[:, :3] = jac[:, :3]
+        a[:, 3:] = tilt @ jac[:, 3:]
+        at = a.transpose(0, 2, 1)
+        delta += (at @ np.linalg.solve(a @ at + damping * np.eye(5), b[:, :, None]))[:, :, 0]
+    return delta
+
+
+def kinematic_correction(
+    task: Catching, trajectory: Trajectory, *, iterations: int = 10, tolerance: float = 1e-9, damping: float = 1e-12
+) -> Trajectory:
+    """Our refinement (module docstring): f(q(t_catch)) = p_catch to ``tolerance`` (m; at most
+    ``iterations`` Gauss–Newton steps),
+    the bat axis at the catch and the start unchanged. Returns a new trajectory with the same extras.
+
+    On the UR10 the 5 constraints fix the step of the first five joints; the sixth, which
+    spins the bat about its axis, stays put. Joint ranges are not enforced.
+    """
+    robot = task.robot
+    model, data = robot.model, robot.data
+    q = trajectory.q.detach().to(torch.float64)
+    start = trajectory.q_start.detach().to(torch.float64)
+    t_catch = trajectory.extras["t_catch"].detach()
+    qc, _ = at_time(q, start, t_catch, task.dt)
+    qc, target = qc.numpy(), trajectory.extras["p_catch"].detach().numpy()
+    knots = np.arange(1, q.shape[1] + 1, dtype=np.float64)
+    last = np.clip(np.floor(t_catch.numpy() / task.dt), 1.0, q.shape[1])  # the knot before the catch
+    ramp = _ramp(knots[None, :] / last[:, None])[:, :, None]  # [B, T, 1]
+    delta = _catch_steps(model, data, task.frame, qc, target, iterations, tolerance, damping)
+    shift = torch.from_numpy(ramp * delta[:, None])
+    return Trajectory(q + shift, trajectory.q_start, dict(trajectory.extras))
+
+
+def refine(
+    task: Catching, model: nn.Module, throws: torch.Tensor, method: Method = "kinematic", iterations: int = 1
+) -> Trajectory:
+    """The planned trajectories for ``throws`` ``[B, 6]``, refined by ``method`` (module docstring);
+    ``iterations``: passes of the network refinement (``"network"``, ``"both"``)."""
+    if method not in METHODS:
+        raise ValueError(f"refinement method must be one of {METHODS}, got {method!r}")
+    with _threads_for(len(throws)), torch.no_grad():
+        if method in ("network", "both") and iterations > 0:
+            traj = network_refinement(task, model, throws, iterations)
+        else:
+            traj = model(throws)
+        if method in ("kinematic", "both"):
+            traj = kinematic_correction(task, traj)
+    return traj
