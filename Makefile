@@ -29,26 +29,29 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/layer_speed.py
 
-# docs/results.md from the trained runs (see docs/catching.md for how each run is trained); ≈ 40 min.
-SHIPPED := runs/catching_margin
+# docs/results.md from the trained runs (see docs/catching.md for how each run is trained); ≈ 90 min.
+SHIPPED := runs/catching_velocity_margin
 results: $(STAMP)
 	$(BIN)/python benchmarks/catching_results.py $(SHIPPED) --grid 10 10 5 10 5 2 \
-		--compare "c_v 0.45=runs/catching_cv045" \
-		--compare "boxes only (sample_margin 0)=runs/catching_v3" \
-		--compare "no mount-clearance term, boxes only=runs/catching_v2" \
-		--compare "ablation: t_catch = t_base (diverged at step 6122; checkpoint of step 6100)=runs/catching_fixed_catch_time_lr" \
-		--compare "ablation: start configuration fixed=runs/catching_fixed_start" \
-		--compare "the paper's schedule with λ = 3 (stalled)=runs/catching_paper_schedule"
+		--compare "a second default run=runs/catching_default_check" \
+		--compare "the previous default (velocity-limit term from 90 %)=runs/catching_margin" \
+		--compare "c_v 0.45 (90 %)=runs/catching_cv045" \
+		--compare "no mount-clearance term, boxes only (90 %)=runs/catching_v2" \
+		--compare "start learned 10× slower (start_lr_scale 0.1)=runs/catching_start_slow" \
+		--compare "exact start gradient (90 %)=runs/catching_start_exact" \
+		--compare "ablation: start configuration fixed (90 %)=runs/catching_fixed_start" \
+		--compare "ablation: t_catch = t_base (90 %, half lr; step 6100, before it diverged)=runs/catching_fixed_catch_time_lr" \
+		--compare "the paper's schedule with λ = 3 (stalled; 90 %)=runs/catching_paper_schedule"
 	$(BIN)/python benchmarks/catching_simulation.py \
-		--model "ours: c_v 0.3, boxes +10 % (shipped)=$(SHIPPED)" \
-		--model "c_v 0.45, boxes +10 %=runs/catching_cv045" \
-		--model "ours on the boxes only (sample_margin 0, the earlier model)=runs/catching_v3" \
-		--model "the paper's schedule with λ = 3 (stalled, stopped at step 2330)=runs/catching_paper_schedule" \
+		--model "ours (shipped): c_v 0.3, velocity-limit term from 80 % of q̇*=$(SHIPPED)" \
+		--model "the previous default: velocity-limit term from 90 %=runs/catching_margin" \
 		--throws 1000 --grid-states 500 --sweep-throws 300 --sweep-models 2 --workers 2
 	$(BIN)/python benchmarks/catching_simulation.py --section simulation-ablations --rates-only \
-		--model "ablation: t_catch = t_base (diverged at step 6122; checkpoint of step 6100)=runs/catching_fixed_catch_time_lr" \
-		--model "ablation: start configuration fixed=runs/catching_fixed_start" \
-		--throws 1000 --grid-states 500 --workers 2
+		--model "a second default run=runs/catching_default_check" \
+		--model "start learned 10× slower (start_lr_scale 0.1)=runs/catching_start_slow" \
+		--model "ablation: start configuration fixed (90 %)=runs/catching_fixed_start" \
+		--model "ablation: t_catch = t_base (90 %, half lr; step 6100)=runs/catching_fixed_catch_time_lr" \
+		--throws 500 --grid-states 200 --workers 2
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

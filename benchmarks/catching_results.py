@@ -22,6 +22,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import sys  # noqa: E402
 
 from bandprec_catching import Catching  # noqa: E402
+from bandprec_catching import evaluation  # noqa: E402
 from bandprec_catching.planner import Catcher  # noqa: E402
 
 
@@ -66,11 +67,11 @@ COMPARED = (
 )
 
 
-def evaluate(path: str, grid: list[int]) -> tuple[dict[str, float], dict, float]:
+def evaluate(path: str, grid: list[int], brief: bool = False) -> tuple[dict[str, float], dict, float]:
     catcher = Catcher.load(path)
     task = Catching(**{**catcher.task.options, "test_grid": grid})
     t0 = time.perf_counter()
-    metrics = task.evaluate(catcher.model, task.test_inputs())
+    metrics = evaluation.evaluate(task, catcher.model, task.test_inputs(), brief=brief)
     return metrics, dict(catcher.task.options), time.perf_counter() - t0
 
 
@@ -111,7 +112,7 @@ def main() -> None:
     plan_names = " | ".join(name for _, name in PLANS)
     others = []
     for label, path in compare:
-        m, o, t = evaluate(path, args.grid)
+        m, o, t = evaluate(path, args.grid, brief=True)
         print(f"{label}: {m}", flush=True)
         others.append((label, path, m, o, t))
     table = [
@@ -121,6 +122,14 @@ def main() -> None:
     for label, path, m, o in [("this model", args.run_dir, metrics, options)] + [x[:4] for x in others]:
         table.append(f"| {label} (`{path}`) | " + " | ".join(f"{m[k]:.4g}" for k, _ in COMPARED)
                      + f" | {paper_loss(o) or ('10.92' if label == 'this model' else '')} |")
+    term_keys = [k for k in metrics if k.startswith("term_")]
+    terms_table = [
+        "| model | " + " | ".join(k[5:].replace("_", " ") for k in term_keys) + " | start configuration q_0 (rad) |",
+        "|---|" + "---|" * (len(term_keys) + 1),
+    ]
+    for label, _path, m, _o in [("this model", args.run_dir, metrics, options)] + [x[:4] for x in others]:
+        start = ", ".join(f"{m[f'start_q{j}']:.3f}" for j in range(6) if f"start_q{j}" in m)
+        terms_table.append(f"| {label} | " + " | ".join(f"{m.get(k, float('nan')):.3g}" for k in term_keys) + f" | {start} |")
     compare_cmd = "".join(f' --compare "{c}"' for c in args.compare)
     text = f"""## Figures on the test grid
 
@@ -131,7 +140,7 @@ Regenerate with
 Model: `{args.run_dir}` (training config: `{json.dumps({k: config[k] for k in ('steps', 'lr', 'damping', 'optimizer') if k in config})}`, task options `{json.dumps({k: options[k] for k in ('velocity_factor', 'sample_margin')})}`).
 Test set: a regular grid of {' × '.join(map(str, args.grid))} = {throws} target states over
 [0.8, 1.2] × [0, 0.6] × [−0.1, 0.2] m × [−3.7, −2.7] × [−0.5, 0.5] × [−4.1, −3.9] m/s, traced
-back 1 s (Sec. 5.4). Evaluation took {elapsed:.0f} s per model on {platform.machine()} ({os.cpu_count()} cores).
+back 1 s (Sec. 5.4). Evaluation took {elapsed:.0f} s for this model ({', '.join(f'{x[4]:.0f}' for x in others)} s for each compared one, in brief) on {platform.machine()} ({os.cpu_count()} cores).
 
 | figure | {plan_names} | paper (Sec. 5.5): plain / refined |
 |---|---|---|---|---|
@@ -166,6 +175,11 @@ Inference time including the refinement, on one core (`OMP_WAIT_POLICY=PASSIVE`;
 "Over τ*" and "over q̇*" count trajectories that exceed a limit anywhere (the network's plans
 unless the column says otherwise); the refinements are one pass of the paper's and ours; the
 paper reports no violations for its model and its ablations.
+
+The mean test loss term by term (weighted as in the test loss; the network's plans), and each
+model's start configuration (`START` = −0.234, −0.487, 1.623, 1.092, −1.425, 0):
+
+{chr(10).join(terms_table)}
 """
     write_section(args.out, "grid", text, title="# Catching: results")
     print(text)

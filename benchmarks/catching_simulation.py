@@ -70,6 +70,11 @@ def pct(x: float) -> str:
     return f"{100 * x:.1f} %"
 
 
+def share(hits: np.ndarray) -> str:
+    """The percentage of true entries, or a dash for none."""
+    return pct(float(np.mean(hits))) if len(hits) else "–"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", action="append", required=True, metavar="LABEL=PATH")
@@ -173,7 +178,7 @@ def main() -> None:
     served = plan.ok
     lines += [
         "",
-        f"### Why the ball bounces out ({label0}, random throws, our refinement)",
+        f"### The impact ({label0}, random throws, our refinement)",
         "",
         f"At the catch the ball moves at {speed[served].mean():.2f} m/s; the bat moves along the ball's velocity at "
         f"{along[served].mean():.2f} m/s (c_v = {catcher.task.options['velocity_factor']} asks for "
@@ -221,9 +226,9 @@ def main() -> None:
         f"The plot bins the random throws of {label0} that touched the bat (bins with ≥ 5 throws): on the left all "
         f"{args.throws} for each refinement at the default contact, on the right the first {args.sweep_throws} (our "
         f"refinement) at three restitutions. Of all {len(full.verdict)} at the default contact, "
-        f"{pct(np.mean(full.verdict[idx == 0] == sim.CAUGHT))} of the "
+        f"{share(full.verdict[idx == 0] == sim.CAUGHT)} of the "
         f"{int((idx == 0).sum())} whose ball met the bat within 3 mm of its axis were caught, "
-        f"{pct(np.mean(full.verdict[idx == 1] == sim.CAUGHT))} of the {int((idx == 1).sum())} others.",
+        f"{share(full.verdict[idx == 1] == sim.CAUGHT)} of the {int((idx == 1).sum())} others.",
         "",
         f"Simulation took {time.perf_counter() - started:.0f} s in all on {platform.machine()} "
         f"({os.cpu_count()} cores, {args.workers} worker processes).",

@@ -128,6 +128,10 @@ class Task(ABC):
     def after_step(self, step: int, terms: Mapping[str, float], optimizer: torch.optim.Optimizer) -> None:
         """Called after each optimizer step with the batch means of all terms (e.g. to blend weights)."""
 
+    def log_values(self, model: nn.Module) -> dict[str, float]:
+        """Extra numbers to log after each step (e.g. a learned parameter), as columns ``x_<key>``; default none."""
+        return {}
+
     def state_dict(self) -> dict[str, Any]:
         """Schedule state to checkpoint (plain Python numbers, lists and dicts)."""
         return {}

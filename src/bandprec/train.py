@@ -390,7 +390,8 @@ def train(
                 row = _train_step(task, model, layer, optimizer, generator, config, step)
                 step += 1
                 task.after_step(step, row, optimizer)
-                row = {"step": step, "lr": config.lr * factor, **row, "time": time.perf_counter() - t0}
+                extra = {f"x_{k}": float(v) for k, v in task.log_values(model).items()}
+                row = {"step": step, "lr": config.lr * factor, **row, **extra, "time": time.perf_counter() - t0}
                 log.write(row)
                 if bar is not None:
                     bar.update(1)
@@ -451,7 +452,7 @@ def _train_step(
 
 def _postfix(row: Mapping[str, float]) -> str:
     skip = {"step", "lr", "time"}
-    return " ".join(f"{k}={v:.3g}" for k, v in row.items() if k not in skip and not k.startswith("w_"))
+    return " ".join(f"{k}={v:.3g}" for k, v in row.items() if k not in skip and not k.startswith(("w_", "x_")))
 
 
 def load_run(run_dir: str | os.PathLike[str]) -> tuple[TrainConfig, Task, nn.Module]:

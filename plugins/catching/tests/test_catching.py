@@ -196,7 +196,11 @@ def test_blending_schedule_and_catch_time_learning_rate():
 
 def test_short_training_run_and_planner(tmp_path):
     config = tr.resolve_config({"task": "catching", "steps": 3, "workers": 0, "task_options": {"knots": 20, "test_grid": [2, 2, 2, 2, 2, 1]}})
-    tr.train(config, tmp_path / "run", progress=False)
+    result = tr.train(config, tmp_path / "run", progress=False)
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))  # the learned start is logged every step
+    assert len(rows) == 3 and float(rows[-1]["x_q0_1"]) == pytest.approx(float(result.model.q0.detach()[1]))
     from bandprec_catching.planner import export
 
     export(tmp_path / "run", tmp_path / "catcher.pt")

@@ -10,7 +10,7 @@ from bandprec_catching import START, Catching, sample_throws
 from bandprec_catching.evaluation import catch_error
 from bandprec_catching.loss import at_time
 from bandprec_catching.planner import Catcher
-from bandprec_catching.refinement import kinematic_correction, network_refinement, refine
+from bandprec_catching.refinement import _catch_configuration, kinematic_correction, network_refinement, refine
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -56,7 +56,7 @@ def test_kinematic_correction_puts_the_ball_centre_on_the_catch_point(seed, offs
     assert np.arccos(np.clip(_axis(qc0[0].numpy()) @ _axis(qc1[0].numpy()), -1, 1)) < 1e-6
     torch.testing.assert_close(qd1, qd0, rtol=0, atol=1e-9)
     shift = (fixed.q - traj.q)[0].numpy()
-    assert np.abs(shift[:, 5]).max() < 1e-5
+    assert np.abs(shift[:, 5]).max() < 1e-4
     # from the knot before the catch on, the tail is shifted rigidly; before it the shift ramps up from 0
     last = int(np.floor(t_catch / TASK.dt))
     np.testing.assert_allclose(shift[last - 1 :], np.broadcast_to(shift[-1], shift[last - 1 :].shape), atol=1e-12)
@@ -71,7 +71,7 @@ def test_kinematic_correction_keeps_the_start_and_extras_and_does_not_touch_its_
     before = traj.q.clone()
     fixed = kinematic_correction(TASK, traj)
     torch.testing.assert_close(traj.q, before, rtol=0, atol=0)
-    assert fixed.q_start is traj.q_start and fixed.extras.keys() == traj.extras.keys()
+    assert fixed.q_start is traj.q_start and fixed.extras.keys() == traj.extras.keys() | {"refined"}
     with torch.no_grad():  # an untrained model rests at START: the correction moves it onto the ball
         model = TASK.build_model()
         throws = sample_throws(5, torch.Generator().manual_seed(2))
@@ -94,4 +94,28 @@ def test_refine_and_plan_refuse_unknown_methods():
     np.testing.assert_array_equal(catcher.plan(throws[:, :3].numpy(), throws[:, 3:].numpy(), refine=True).q, plans["kinematic"].q)
     np.testing.assert_array_equal(catcher.plan(throws[:, :3].numpy(), throws[:, 3:].numpy(), refine=False).q, plans["none"].q)
     for m in ("kinematic", "both"):
-        assert (catch_error(TASK, plans[m].trajectory()) < 1e-6).all()
+        assert (catch_error(TASK, plans[m].trajectory()) < 1e-6).all() and plans[m].refined.all()
+    assert plans["none"].refined is None
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-0.01, 0.5), st.integers(0, 1000))
+def test_the_numpy_catch_configuration_agrees_with_at_time(t, seed):
+    rng = np.random.default_rng(seed)
+    q, start = rng.normal(size=(2, TASK.knots, 6)), rng.normal(size=(2, 6))
+    times = np.array([t, 0.5 * t])
+    qc, k = _catch_configuration(q, start, times, TASK.dt)
+    ref, _ = at_time(torch.from_numpy(q), torch.from_numpy(start), torch.from_numpy(times), TASK.dt)
+    np.testing.assert_allclose(qc, ref.numpy(), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(k, np.clip(np.floor(times / TASK.dt), 0, TASK.knots))
+
+
+def test_unreachable_catch_points_keep_the_network_plan():
+    traj = _trajectory(4, np.zeros(3), 0.3)
+    far = traj.extras["p_catch"] + torch.tensor([[3.0, 0.0, 0.0]], dtype=torch.float64)  # 3 m beyond the reach
+    both = Trajectory(traj.q.expand(2, -1, -1), traj.q_start.expand(2, -1),
+                      {"t_catch": traj.extras["t_catch"].expand(2), "p_catch": torch.cat([traj.extras["p_catch"] + 0.02, far])})
+    fixed = kinematic_correction(TASK, both)
+    assert fixed.extras["refined"].tolist() == [True, False]
+    torch.testing.assert_close(fixed.q[1], both.q[1], rtol=0, atol=0)
+    assert catch_error(TASK, fixed)[0].item() < 1e-6

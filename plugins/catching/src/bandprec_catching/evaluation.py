@@ -41,7 +41,7 @@ def _figures(
     torque, velocity = task.limit_ratios(traj)
     out = {
         "loss": sum(weights[k] * v for k, v in terms.items()).numpy(), "torque": torque, "velocity": velocity,
-        "error": catch_error(task, traj).numpy(),
+        "error": catch_error(task, traj).numpy(), **{f"term_{k}": (weights[k] * v).numpy() for k, v in terms.items()},
     }
     if checker is not None:
         qn = traj.q.numpy()
@@ -56,12 +56,14 @@ def _figures(
 @torch.no_grad()
 def evaluate(
     task: Catching, model: nn.Module, throws: torch.Tensor, *, chunk: int = 1000, refinements: int = 3,
-    collision_every: int = 5,
+    collision_every: int = 5, brief: bool = False,
 ) -> dict[str, float]:
     """The figures of Sec. 5.5 on ``throws`` (e.g. the test grid), for the network's own plans,
     after the paper's refinement (1..``refinements`` passes) and after ours (``kinematic_``).
 
-    Collisions are checked at every ``collision_every``-th knot and the last (0: not checked).
+    Collisions are checked at every ``collision_every``-th knot and the last (0: not checked), for the
+    network's plans and ours. ``brief``: for comparing models, only the catch error after the
+    paper's refinement (one pass), and no timing.
     """
     from .collisions import CollisionChecker
 
@@ -69,12 +71,16 @@ def evaluate(
     checker = CollisionChecker(task.scene) if collision_every else None
     layer = DynamicsLayer(task.robot, dt=task.dt)
     parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in FULL}
-    passes: dict[int, list[np.ndarray]] = {k: [] for k in range(2, refinements + 1)}
+    passes: dict[int, list[np.ndarray]] = {} if brief else {k: [] for k in range(2, refinements + 1)}
     for x in torch.split(throws, chunk):
         raw = model(x)
-        plans = {"raw": raw, "network": network_refinement(task, model, x, 1), "kinematic": kinematic_correction(task, raw)}
-        for name, traj in plans.items():
+        network = network_refinement(task, model, x, 1)
+        for name, traj in (("raw", raw), ("kinematic", kinematic_correction(task, raw))):
             parts[name].append(_figures(task, layer, x, traj, checker, collision_every))
+        if brief:
+            parts["network"].append({"error": catch_error(task, network).numpy()})
+            continue
+        parts["network"].append(_figures(task, layer, x, network, None, collision_every))  # no collision check (time)
         for k in passes:
             passes[k].append(catch_error(task, network_refinement(task, model, x, k)).numpy())
     metrics = {"throws": float(len(throws))}
@@ -83,23 +89,30 @@ def evaluate(
         prefix = "" if name == "raw" else f"{name}_"
         err = fig["error"] * 1e3
         metrics.update({
-            f"{prefix}test_loss_mean": float(fig["loss"].mean()),
-            f"{prefix}torque_limit_exceeded": float((fig["torque"] > 1.0).sum()),
-            f"{prefix}velocity_limit_exceeded": float((fig["velocity"] > 1.0).sum()),
             f"{prefix}catch_error_mean_mm": float(err.mean()),
             f"{prefix}catch_error_p95_mm": float(np.percentile(err, 95)),
             f"{prefix}catch_error_max_mm": float(err.max()),
         })
-        if checker is not None:
+        if "loss" in fig:
+            metrics.update({
+                f"{prefix}test_loss_mean": float(fig["loss"].mean()),
+                f"{prefix}torque_limit_exceeded": float((fig["torque"] > 1.0).sum()),
+                f"{prefix}velocity_limit_exceeded": float((fig["velocity"] > 1.0).sum()),
+            })
+        if "collision" in fig:
             metrics[f"{prefix}collisions"] = float(fig["collision"].sum())
             metrics[f"{prefix}collisions_with_mount"] = float(fig["mount"].sum())
+        if name == "raw":  # the test loss term by term (weighted)
+            metrics.update({k: float(v.mean()) for k, v in fig.items() if k.startswith("term_")})
     for k, errors in passes.items():
         err = np.concatenate(errors) * 1e3
         metrics[f"network{k}_catch_error_mean_mm"] = float(err.mean())
         metrics[f"network{k}_catch_error_p95_mm"] = float(np.percentile(err, 95))
     if checker is not None:
         metrics["collision_check_every_knots"] = float(collision_every)
-    metrics.update(_timing(task, model, throws[:256]))
+    metrics.update({f"start_q{j}": float(v) for j, v in enumerate(model.q0.detach())})
+    if not brief:
+        metrics.update(_timing(task, model, throws[:256]))
     return metrics
 
 

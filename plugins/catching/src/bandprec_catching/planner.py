@@ -41,6 +41,8 @@ class Plan:
     v0: np.ndarray  #: [N, 3] initial ball velocity at t = 0
     dt: float = 0.008
     scene: SceneConfig = SceneConfig()  #: the geometry the model was trained for (mount, bat, ball)
+    #: [N] bool with our refinement: whether its solve converged (where not, q is the network's plan)
+    refined: np.ndarray | None = None
 
     def trajectory(self) -> Trajectory:
         """The plan as a :class:`bandprec.Trajectory` (q, q_start per throw, t_catch and p_catch in ``extras``)."""
@@ -117,6 +119,7 @@ class Catcher:
             v0=v0.copy(),
             dt=self.task.dt,
             scene=self.task.scene,
+            refined=traj.extras["refined"].numpy() & ok.numpy() if "refined" in traj.extras else None,
         )
 
 

@@ -70,12 +70,15 @@ def _ramp(u: np.ndarray) -> np.ndarray:
 def _catch_steps(
     model: pin.Model, data: pin.Data, frame: int, qc: np.ndarray, target: np.ndarray, iterations: int,
     tolerance: float, damping: float,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """``[B, D]`` steps Δ with f(qc + Δ) = target and R_z(qc + Δ) = R_z(qc): Gauss–Newton with
     damped minimum-norm steps on 5 constraints, the position and x·R_z = y·R_z = 0 for the bat's
     x and y axes at qc (their linearisation: rotations about y and −x), until every residual is
-    below ``tolerance`` (m, rad) or after ``iterations`` steps."""
+    below ``tolerance`` (m, rad) or after ``iterations`` steps. No step moves a joint by more than
+    :data:`MAX_STEP`. Returns Δ and whether each throw converged."""
     batch, dof = qc.shape
+    if batch == 0:
+        return np.zeros_like(qc), np.ones(0, dtype=bool)
     jac = np.empty((batch, 6, dof))
     position, rotation = np.empty((batch, 3)), np.empty((batch, 3, 3))
     a, b = np.empty((batch, 5, dof)), np.empty((batch, 5))
@@ -100,33 +103,51 @@ def _catch_steps(
         a[:, :3] = jac[:, :3]
         a[:, 3:] = tilt @ jac[:, 3:]
         at = a.transpose(0, 2, 1)
-        delta += (at @ np.linalg.solve(a @ at + damping * np.eye(5), b[:, :, None]))[:, :, 0]
-    return delta
+        step = (at @ np.linalg.solve(a @ at + damping * np.eye(5), b[:, :, None]))[:, :, 0]
+        delta += step * np.minimum(1.0, MAX_STEP / np.abs(step).max(axis=1, initial=1e-300))[:, None]
+    return delta, np.abs(b).max(axis=1) < tolerance
+
+
+#: The largest change of one joint in one Gauss–Newton step (rad): a trust region for catch points
+#: near the edge of the workspace, where the minimum-norm step grows without bound.
+MAX_STEP = 0.2
 
 
 def kinematic_correction(
-    task: Catching, trajectory: Trajectory, *, iterations: int = 10, tolerance: float = 1e-9, damping: float = 1e-12
+    task: Catching, trajectory: Trajectory, *, iterations: int = 10, tolerance: float = 1e-7, damping: float = 1e-12
 ) -> Trajectory:
-    """Our refinement (module docstring): f(q(t_catch)) = p_catch to ``tolerance`` (m; at most
-    ``iterations`` Gauss–Newton steps),
-    the bat axis at the catch and the start unchanged. Returns a new trajectory with the same extras.
+    """Our refinement (module docstring): f(q(t_catch)) = p_catch to ``tolerance`` (m, in at most
+    ``iterations`` Gauss–Newton steps), with the bat axis at the catch and the start unchanged.
+    Returns a new trajectory with the extras and ``extras["refined"]`` ``[B]`` (bool): where the
+    solve did not converge (a catch point the arm cannot reach with that bat axis), the plan
+    is the network's, unchanged.
 
     On the UR10 the 5 constraints fix the step of the first five joints; the sixth, which
     spins the bat about its axis, stays put. Joint ranges are not enforced.
     """
     robot = task.robot
-    model, data = robot.model, robot.data
     q = trajectory.q.detach().to(torch.float64)
-    start = trajectory.q_start.detach().to(torch.float64)
-    t_catch = trajectory.extras["t_catch"].detach()
-    qc, _ = at_time(q, start, t_catch, task.dt)
-    qc, target = qc.numpy(), trajectory.extras["p_catch"].detach().numpy()
+    qn = q.numpy()
+    start = trajectory.q_start.detach().to(torch.float64).numpy()
+    qc, last = _catch_configuration(qn, start, trajectory.extras["t_catch"].detach().numpy(), task.dt)
+    target = trajectory.extras["p_catch"].detach().numpy()
+    delta, converged = _catch_steps(robot.model, robot.data, task.frame, qc, target, iterations, tolerance, damping)
+    delta[~converged] = 0.0
     knots = np.arange(1, q.shape[1] + 1, dtype=np.float64)
-    last = np.clip(np.floor(t_catch.numpy() / task.dt), 1.0, q.shape[1])  # the knot before the catch
-    ramp = _ramp(knots[None, :] / last[:, None])[:, :, None]  # [B, T, 1]
-    delta = _catch_steps(model, data, task.frame, qc, target, iterations, tolerance, damping)
-    shift = torch.from_numpy(ramp * delta[:, None])
-    return Trajectory(q + shift, trajectory.q_start, dict(trajectory.extras))
+    ramp = _ramp(knots[None, :] / np.maximum(last, 1)[:, None])[:, :, None]  # [B, T, 1]: 1 from the knot before the catch
+    extras = {**trajectory.extras, "refined": torch.from_numpy(converged)}
+    return Trajectory(q + torch.from_numpy(ramp * delta[:, None]), trajectory.q_start, extras)
+
+
+def _catch_configuration(q: np.ndarray, start: np.ndarray, t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """q(t) (eq. 4) and the knot k ≤ t/Δt before it, in NumPy (``loss.at_time`` is the
+    differentiable version; the tests check that they agree)."""
+    s = np.clip(t / dt, 0.0, q.shape[1])
+    k = np.minimum(np.floor(s).astype(np.int64), q.shape[1])
+    knots = np.concatenate([start[:, None], q, q[:, -1:]], axis=1)  # knots 0..T+1
+    rows = np.arange(len(q))
+    lo, hi = knots[rows, k], knots[rows, k + 1]
+    return lo + (s - k)[:, None] * (hi - lo), k
 
 
 def refine(

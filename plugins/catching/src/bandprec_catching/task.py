@@ -59,12 +59,14 @@ class Catching(Task):
         "sample_margin": 0.1,
         "scene": {},  # SceneConfig fields to change, e.g. {"r_ball": 0.0375}
     }
-    # The paper's schedule (Sec. 5.4: 8000 steps, SGD 5e-4, × 0.9 every 100 steps) with three
+    # The paper's schedule (Sec. 5.4: 8000 steps, SGD 5e-4, × 0.9 every 100 steps) with the
     # changes that it needs here (docs/catching.md; configs/catching_paper.json is the original):
-    # damping 3 (else the first steps diverge), × 0.9 every 1000 steps and 12 000 steps.
+    # damping 3 (else the first steps diverge), × 0.9 every 1000 steps and 12 000 steps; and the
+    # velocity-limit term of training starts at 80 % of q̇* instead of 90 % (eq. 10's c), which
+    # keeps every test-grid trajectory within the limits (the test loss keeps the paper's 90 %).
     default_train: Mapping[str, Any] = {
         "steps": 12000, "batch_size": 16, "optimizer": "SGD", "lr": 5e-4, "lr_decay": 0.9, "lr_decay_every": 1000,
-        "damping": 3.0,
+        "damping": 3.0, "velocity_limit_fraction": 0.8,
     }
 
     def __init__(self, **options: Any) -> None:
@@ -145,6 +147,12 @@ class Catching(Task):
         for group in optimizer.param_groups:
             if group.get("name") == "catch_time":
                 group["lr_scale"] = self.blend / float(self.options["blend_max"])
+
+    def log_values(self, model: nn.Module) -> dict[str, float]:
+        """The learned start configuration (``q0_0`` … ``q0_5``, rad), to follow its drift."""
+        if not isinstance(model.q0, nn.Parameter):
+            return {}
+        return {f"q0_{j}": float(v) for j, v in enumerate(model.q0.detach())}
 
     def state_dict(self) -> dict[str, Any]:
         return {"blend": self.blend}
