@@ -30,28 +30,20 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/layer_speed.py
 
 # docs/results.md from the trained runs (see docs/catching.md for how each run is trained); ≈ 90 min.
+# The timing (the last script) wants an idle machine.
 SHIPPED := runs/catching_velocity_margin
 results: $(STAMP)
 	$(BIN)/python benchmarks/catching_results.py $(SHIPPED) --grid 10 10 5 10 5 2 \
 		--compare "a second default run=runs/catching_default_check" \
 		--compare "the previous default (velocity-limit term from 90 %)=runs/catching_margin" \
-		--compare "c_v 0.45 (90 %)=runs/catching_cv045" \
-		--compare "no mount-clearance term, boxes only (90 %)=runs/catching_v2" \
 		--compare "start learned 10× slower (start_lr_scale 0.1)=runs/catching_start_slow" \
 		--compare "exact start gradient (90 %)=runs/catching_start_exact" \
 		--compare "ablation: start configuration fixed (90 %)=runs/catching_fixed_start" \
 		--compare "ablation: t_catch = t_base (90 %, half lr; step 6100, before it diverged)=runs/catching_fixed_catch_time_lr" \
 		--compare "the paper's schedule with λ = 3 (stalled; 90 %)=runs/catching_paper_schedule"
-	$(BIN)/python benchmarks/catching_simulation.py \
-		--model "ours (shipped): c_v 0.3, velocity-limit term from 80 % of q̇*=$(SHIPPED)" \
-		--model "the previous default: velocity-limit term from 90 %=runs/catching_margin" \
-		--throws 1000 --grid-states 500 --sweep-throws 300 --sweep-models 2 --workers 2
-	$(BIN)/python benchmarks/catching_simulation.py --section simulation-ablations --rates-only \
-		--model "a second default run=runs/catching_default_check" \
-		--model "start learned 10× slower (start_lr_scale 0.1)=runs/catching_start_slow" \
-		--model "ablation: start configuration fixed (90 %)=runs/catching_fixed_start" \
-		--model "ablation: t_catch = t_base (90 %, half lr; step 6100)=runs/catching_fixed_catch_time_lr" \
-		--throws 500 --grid-states 200 --workers 2
+	$(BIN)/python benchmarks/catching_simulation.py --model "ours (shipped)=$(SHIPPED)" \
+		--throws 1000 --grid-states 500 --sweep-throws 100 --sweep-models 1 --workers 2
+	$(BIN)/python benchmarks/catching_timing.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

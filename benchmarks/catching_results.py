@@ -49,12 +49,6 @@ PAPER = {
     "collisions": ("not reported", ""),
 }
 PLANS = (("", "network's plan"), ("network_", "the paper's refinement (1 pass)"), ("kinematic_", "our refinement (kinematic)"))
-TIMING = {
-    "kinematic_inference_single_ms": "one ball, our refinement (ms)",
-    "network_inference_single_ms": "one ball, the paper's refinement (ms)",
-    "kinematic_inference_batched_ms_per_ball": "batch of 256, our refinement (ms per ball)",
-    "network_inference_batched_ms_per_ball": "batch of 256, the paper's refinement (ms per ball)",
-}
 
 
 #: The paper's mean test loss of its ablations (Sec. 5.5), keyed by the task option that makes them.
@@ -108,7 +102,6 @@ def main() -> None:
         f"| {k} | {metrics[f'network{k}_catch_error_mean_mm']:.4g} | {metrics[f'network{k}_catch_error_p95_mm']:.4g} |"
         for k in passes
     )
-    timing = "\n".join(f"| {label} | {metrics[key]:.3g} |" for key, label in TIMING.items() if key in metrics)
     plan_names = " | ".join(name for _, name in PLANS)
     others = []
     for label, path in compare:
@@ -120,7 +113,7 @@ def main() -> None:
         "|---|" + "---|" * (len(COMPARED) + 1),
     ]
     for label, path, m, o in [("this model", args.run_dir, metrics, options)] + [x[:4] for x in others]:
-        table.append(f"| {label} (`{path}`) | " + " | ".join(f"{m[k]:.4g}" for k, _ in COMPARED)
+        table.append(f"| {label} (`{path}`) | " + " | ".join(f"{m[k]:.4g}" if k in m else "" for k, _ in COMPARED)
                      + f" | {paper_loss(o) or ('10.92' if label == 'this model' else '')} |")
     term_keys = [k for k in metrics if k.startswith("term_")]
     terms_table = [
@@ -161,12 +154,8 @@ The paper's refinement iterated (each pass adds the remaining error again):
 | 1 | {metrics['network_catch_error_mean_mm']:.4g} | {metrics['network_catch_error_p95_mm']:.4g} |
 {rows_passes}
 
-Inference time including the refinement, on one core (`OMP_WAIT_POLICY=PASSIVE`; the paper:
-≈ 2 ms per ball with its refinement, TensorFlow on a notebook CPU):
-
-| case | time |
-|---|---|
-{timing}
+The planning time per ball is in the section "Planning time" below
+(`benchmarks/catching_timing.py`, run on an idle machine).
 
 ### Recipes and ablations on the same grid
 

@@ -62,8 +62,8 @@ def evaluate(
     after the paper's refinement (1..``refinements`` passes) and after ours (``kinematic_``).
 
     Collisions are checked at every ``collision_every``-th knot and the last (0: not checked), for the
-    network's plans and ours. ``brief``: for comparing models, only the catch error after the
-    paper's refinement (one pass), and no timing.
+    network's plans and ours. ``brief``: for comparing models, only the catch error after either
+    refinement (the paper's: one pass), and no timing.
     """
     from .collisions import CollisionChecker
 
@@ -74,12 +74,13 @@ def evaluate(
     passes: dict[int, list[np.ndarray]] = {} if brief else {k: [] for k in range(2, refinements + 1)}
     for x in torch.split(throws, chunk):
         raw = model(x)
-        network = network_refinement(task, model, x, 1)
-        for name, traj in (("raw", raw), ("kinematic", kinematic_correction(task, raw))):
-            parts[name].append(_figures(task, layer, x, traj, checker, collision_every))
+        network, kinematic = network_refinement(task, model, x, 1), kinematic_correction(task, raw)
+        parts["raw"].append(_figures(task, layer, x, raw, checker, collision_every))
         if brief:
             parts["network"].append({"error": catch_error(task, network).numpy()})
+            parts["kinematic"].append({"error": catch_error(task, kinematic).numpy()})
             continue
+        parts["kinematic"].append(_figures(task, layer, x, kinematic, checker, collision_every))
         parts["network"].append(_figures(task, layer, x, network, None, collision_every))  # no collision check (time)
         for k in passes:
             passes[k].append(catch_error(task, network_refinement(task, model, x, k)).numpy())

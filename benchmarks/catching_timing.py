@@ -1,0 +1,84 @@
+r"""The "timing" section of docs/results.md: planning time per ball, with each refinement.
+
+    .venv/bin/python benchmarks/catching_timing.py [MODEL] [--repeats 1000] [--out docs/results.md]
+
+Run it on an idle machine: one ball at a time (the median of ``--repeats`` planning calls,
+``refine`` of ``bandprec_catching.refinement`` and the whole ``Catcher.plan``) and batches
+of 256 and 1000 throws (per ball), for our refinement, the paper's and none.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from bandprec_catching import Catcher, refine, sample_throws  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _sections import write_section  # noqa: E402
+
+NAMES = {"kinematic": "ours (kinematic)", "network": "the paper's (network, one pass)", "none": "none"}
+
+
+def median_ms(fn, repeats: int) -> float:
+    fn(0)  # warm-up
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        fn(i)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model", nargs="?", help="model file or run directory (default: the shipped model)")
+    parser.add_argument("--repeats", type=int, default=1000)
+    parser.add_argument("--out", default="docs/results.md")
+    args = parser.parse_args()
+    catcher = Catcher.load(args.model)
+    task, model = catcher.task, catcher.model
+    throws = sample_throws(1000, torch.Generator().manual_seed(3))
+    p0, v0 = throws[:, :3].numpy(), throws[:, 3:].numpy()
+    n = len(throws)
+    rows = []
+    for method, name in NAMES.items():
+        one = median_ms(lambda i: refine(task, model, throws[i % n : i % n + 1], method), args.repeats)
+        plan = median_ms(lambda i: catcher.plan(p0[i % n : i % n + 1], v0[i % n : i % n + 1], refine=method), args.repeats)
+        batches = []
+        for size in (256, 1000):
+            t0 = time.perf_counter()
+            catcher.plan(p0[:size], v0[:size], refine=method)
+            batches.append(1e3 * (time.perf_counter() - t0) / size)
+        rows.append(f"| {name} | {one:.3f} | {plan:.3f} | {batches[0]:.4f} | {batches[1]:.4f} |")
+    command = "    .venv/bin/python benchmarks/catching_timing.py" + (f" {args.model}" if args.model else "")
+    text = f"""## Planning time
+
+Regenerate (on an idle machine) with
+
+{command}
+
+Milliseconds per ball on {platform.machine()} ({os.cpu_count()} cores; single balls run on one
+thread): one ball at a time, the median of {args.repeats} calls of `refine` (the networks and the
+refinement) and of the whole `Catcher.plan` (with the input checks and the conversion to NumPy),
+and batches of 256 and 1000 throws through `Catcher.plan`. The model: {args.model or "the shipped one"}.
+The paper: ≈ 2 ms per ball with its refinement (TensorFlow, a notebook CPU).
+
+| refinement | one ball, `refine` | one ball, `Catcher.plan` | batch of 256 | batch of 1000 |
+|---|---|---|---|---|
+{chr(10).join(rows)}
+"""
+    write_section(args.out, "timing", text, title="# Catching: results")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
