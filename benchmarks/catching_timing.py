@@ -18,24 +18,14 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from bandprec_catching import Catcher, refine, sample_throws  # noqa: E402
+from bandprec_catching.evaluation import median_ms  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402
 
 NAMES = {"kinematic": "ours (kinematic)", "network": "the paper's (network, one pass)", "none": "none"}
-
-
-def median_ms(fn, repeats: int) -> float:
-    fn(0)  # warm-up
-    times = []
-    for i in range(repeats):
-        t0 = time.perf_counter()
-        fn(i)
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
 
 
 def main() -> None:

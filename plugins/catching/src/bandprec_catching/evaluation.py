@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -12,13 +13,13 @@ from torch import nn
 from bandprec import DynamicsLayer, Trajectory
 
 from .loss import at_time
-from .refinement import kinematic_correction, network_refinement, refine
+from .refinement import kinematic_correction, network_passes, refine
 
 if TYPE_CHECKING:
     from .collisions import CollisionChecker
     from .task import Catching
 
-__all__ = ["catch_error", "evaluate"]
+__all__ = ["catch_error", "evaluate", "median_ms"]
 
 #: The plans that get every figure: the network's own, the paper's refinement (one pass) and ours.
 FULL = ("raw", "network", "kinematic")
@@ -74,7 +75,8 @@ def evaluate(
     passes: dict[int, list[np.ndarray]] = {} if brief else {k: [] for k in range(2, refinements + 1)}
     for x in torch.split(throws, chunk):
         raw = model(x)
-        network, kinematic = network_refinement(task, model, x, 1), kinematic_correction(task, raw)
+        refined = list(network_passes(task, model, x, max(1, len(passes) + 1), raw))  # the paper's, pass by pass
+        network, kinematic = refined[0], kinematic_correction(task, raw)
         parts["raw"].append(_figures(task, layer, x, raw, checker, collision_every))
         if brief:
             parts["network"].append({"error": catch_error(task, network).numpy()})
@@ -83,7 +85,7 @@ def evaluate(
         parts["kinematic"].append(_figures(task, layer, x, kinematic, checker, collision_every))
         parts["network"].append(_figures(task, layer, x, network, None, collision_every))  # no collision check (time)
         for k in passes:
-            passes[k].append(catch_error(task, network_refinement(task, model, x, k)).numpy())
+            passes[k].append(catch_error(task, refined[k - 1]).numpy())
     metrics = {"throws": float(len(throws))}
     for name in FULL:
         fig = {key: np.concatenate([p[key] for p in parts[name]]) for key in parts[name][0]}
@@ -117,21 +119,24 @@ def evaluate(
     return metrics
 
 
+def median_ms(fn: Callable[[int], object], repeats: int) -> float:
+    """The median wall time of ``fn(i)`` for i = 0..repeats − 1, ms (after one warm-up call)."""
+    fn(0)
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        fn(i)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
 def _timing(task: Catching, model: nn.Module, throws: torch.Tensor, repeats: int = 50) -> dict[str, float]:
     """Inference time including the refinement: one ball at a time (median of ``repeats``) and a batch
     of 256 (per ball), for our refinement (``kinematic``) and the paper's (``network``, one pass)."""
-    out = {}
+    out, n = {}, len(throws)
     for method in ("kinematic", "network"):
-        refine(task, model, throws[:1], method)  # warm-up
-        single = []
-        for i in range(repeats):
-            x = throws[i % len(throws) : i % len(throws) + 1]
-            t0 = time.perf_counter()
-            refine(task, model, x, method)
-            single.append(time.perf_counter() - t0)
+        out[f"{method}_inference_single_ms"] = median_ms(lambda i: refine(task, model, throws[i % n : i % n + 1], method), repeats)
         t0 = time.perf_counter()
         refine(task, model, throws, method)
-        batched = (time.perf_counter() - t0) / len(throws)
-        out[f"{method}_inference_single_ms"] = 1e3 * float(np.median(single))
-        out[f"{method}_inference_batched_ms_per_ball"] = 1e3 * batched
+        out[f"{method}_inference_batched_ms_per_ball"] = 1e3 * (time.perf_counter() - t0) / n
     return out

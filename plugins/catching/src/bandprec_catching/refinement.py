@@ -28,7 +28,7 @@ from .loss import at_time
 if TYPE_CHECKING:
     from .task import Catching
 
-__all__ = ["METHODS", "Method", "kinematic_correction", "network_refinement", "refine"]
+__all__ = ["METHODS", "Method", "kinematic_correction", "network_passes", "network_refinement", "refine"]
 
 Method = Literal["none", "network", "kinematic", "both"]
 METHODS: tuple[str, ...] = ("none", "network", "kinematic", "both")
@@ -49,15 +49,26 @@ def _threads_for(batch: int) -> Iterator[None]:
         torch.set_num_threads(threads)
 
 
-def network_refinement(task: Catching, model: nn.Module, throws: torch.Tensor, iterations: int = 1) -> Trajectory:
-    """The paper's refinement (Sec. 5.5), ``iterations`` times: the network is asked for
-    p_catch + Σ (p_catch − f(q(t_catch))) with the catch timing of the first pass."""
-    traj = model(throws)
+def network_passes(
+    task: Catching, model: nn.Module, throws: torch.Tensor, iterations: int, first: Trajectory | None = None
+) -> Iterator[Trajectory]:
+    """The plans after each of ``iterations`` passes of the paper's refinement (Sec. 5.5): the
+    network is asked for p_catch + Σ (p_catch − f(q(t_catch))) with the catch timing of its
+    unrefined plan ``first`` (computed if not given)."""
+    traj = model(throws) if first is None else first
     aim = torch.zeros_like(throws[:, :3])
     for _ in range(iterations):
         qc, _ = at_time(traj.q, traj.q_start, traj.extras["t_catch"], task.dt)
         aim = aim + traj.extras["p_catch"] - task.kinematics.position(qc, task.frame)
         traj = model(throws, aim=aim, timing=traj.extras)
+        yield traj
+
+
+def network_refinement(task: Catching, model: nn.Module, throws: torch.Tensor, iterations: int = 1) -> Trajectory:
+    """The paper's refinement (Sec. 5.5), ``iterations`` passes (:func:`network_passes`)."""
+    traj = model(throws)
+    for traj in network_passes(task, model, throws, iterations, traj):
+        pass
     return traj
 
 
@@ -65,6 +76,11 @@ def _ramp(u: np.ndarray) -> np.ndarray:
     """The quintic smoothstep 10u³ − 15u⁴ + 6u⁵ on [0, 1] (zero velocity and acceleration at both ends)."""
     u = np.clip(u, 0.0, 1.0)
     return u**3 * (10.0 + u * (-15.0 + 6.0 * u))
+
+
+#: The largest change of one joint in one Gauss–Newton step (rad): a trust region for catch points
+#: near the edge of the workspace, where the minimum-norm step grows without bound.
+MAX_STEP = 0.2
 
 
 def _catch_steps(
@@ -106,11 +122,6 @@ def _catch_steps(
         step = (at @ np.linalg.solve(a @ at + damping * np.eye(5), b[:, :, None]))[:, :, 0]
         delta += step * np.minimum(1.0, MAX_STEP / np.abs(step).max(axis=1, initial=1e-300))[:, None]
     return delta, np.abs(b).max(axis=1) < tolerance
-
-
-#: The largest change of one joint in one Gauss–Newton step (rad): a trust region for catch points
-#: near the edge of the workspace, where the minimum-norm step grows without bound.
-MAX_STEP = 0.2
 
 
 def kinematic_correction(
