@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PLUGINS := $(wildcard plugins/*/pyproject.toml)
 
-.PHONY: all install test demo bench results clean
+.PHONY: all install test demo bench bench-step-control bench-crocoddyl results clean
 
 all: test
 
@@ -29,6 +29,22 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/layer_speed.py
 
+# The step control on untuned per-instance problems (robots × lengths × task weights × learning rates); ≈ 30 min.
+bench-step-control: $(STAMP)
+	$(BIN)/python benchmarks/step_control.py --out docs/benchmarks.md
+
+# Per-instance solve time beside crocoddyl's FDDP on the same reach problem. crocoddyl needs pin 4.0.0
+# (with 4.1 its dynamics silently lose gravity), so it gets an environment of its own.
+CROC := .venv-crocoddyl
+$(CROC)/.installed:
+	test -x $(CROC)/bin/python || $(PYTHON) -m venv $(CROC)
+	$(CROC)/bin/python -m pip install --quiet "pin==4.0.0" crocoddyl example-robot-data
+	touch $@
+
+bench-crocoddyl: $(STAMP) $(CROC)/.installed
+	$(BIN)/python benchmarks/solve_speed.py
+	$(CROC)/bin/python benchmarks/crocoddyl_reach.py
+
 # docs/results.md from the trained runs (see docs/catching.md for how each run is trained); ≈ 90 min.
 # The timing (the last script) wants an idle machine.
 SHIPPED := runs/catching_velocity_margin
@@ -46,4 +62,4 @@ results: $(STAMP)
 	$(BIN)/python benchmarks/catching_timing.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis
+	rm -rf $(VENV) $(CROC) .pytest_cache .hypothesis

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 BIN = Path(sys.executable).with_name("bandprec")
-TINY = {"task_options": {"knots": 8, "hidden": 8, "test_grid": 2, "reach_time": None}, "workers": 0, "checkpoint_every": 2}
+TINY = {"task_options": {"knots": 8, "hidden": 8, "test_grid": 2, "reach_time": None}, "workers": 0, "checkpoint_every": 2,
+        "lr_schedule": "step"}  # a schedule that runs can be resumed with other --steps (a cosine one refuses)
 
 
 def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -134,3 +135,15 @@ def test_argument_errors_exit_nonzero():
 def test_module_entry_point():
     proc = subprocess.run([sys.executable, "-m", "bandprec.cli", "tasks"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and "reaching" in proc.stdout
+
+
+def test_output_into_a_closed_pipe_is_quiet():
+    """`bandprec … | head` whose reader has gone: no "[Errno 32] Broken pipe", exit 0."""
+    read, write = os.pipe()
+    os.close(read)  # the reader is gone before the first line is written
+    try:
+        proc = subprocess.run([str(BIN), "tasks"], stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write)
+    assert proc.returncode == 0, proc.stderr
+    assert "Broken pipe" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

@@ -246,6 +246,7 @@ def task_terms(rng, shape):
 
 
 def _layer(**kw):
+    kw.setdefault("trust_region", None)  # the backward of eq. 15 itself; the step control: test_trust_region.py
     return bandprec.DynamicsLayer(robot(), dt=DT, **kw)
 
 
@@ -731,8 +732,28 @@ def test_all_weights_zero_without_damping_is_not_positive_definite():
     # one sample with zero weights in a batch is named
     q.grad = None
     q_out, losses = _layer()(q, s)
-    with pytest.raises(bandprec.NotPositiveDefiniteError, match="batch element 1"):
+    with pytest.raises(bandprec.NotPositiveDefiniteError, match="batch element 1 .*every loss weight of this sample is zero"):
         (losses["torque"] * torch.tensor([1.0, 0.0], dtype=torch.float64)).sum().backward()
+
+
+def test_singular_matrix_reasons_name_the_cause():
+    """Under a fixed damping the error says why H is singular: zero weights, or a trajectory far outside the
+    robot's range of motion (after a too large step), not "give the torque term a positive weight"."""
+    q, s = _good()
+    spec = _layer()._spec
+    wild = q.detach().numpy().copy()
+    wild[1, ::2] += 300.0  # knots alternating by 300 rad: ≈ 37 500 rad/s
+    ctx = spec.context(wild, s.detach().numpy())
+    weights = np.array([[1.0, 1.0, 5.0], [1.0, 1.0, 5.0]])
+    assert "times the velocity limit" in spec.why_singular(ctx, weights, 1)
+    assert "trust region" in spec.why_singular(ctx, weights, 1)
+    assert "positive damping" in spec.why_singular(ctx, weights, 0)  # a sane trajectory: another cause
+    assert "every loss weight of this sample is zero" in spec.why_singular(ctx, np.zeros((2, 3)), 0)
+    # and the default trust region gives a finite step for the wild trajectory
+    wild_t = torch.tensor(wild, requires_grad=True)
+    q_out, losses = bandprec.DynamicsLayer(robot(), dt=DT)(wild_t, s)
+    (losses["torque"] + 1e3 * (q_out**2).sum((1, 2))).sum().backward()
+    assert torch.isfinite(wild_t.grad).all()
 
 
 def test_all_weights_zero_with_damping_divides_by_it():
@@ -756,13 +777,13 @@ def _limits(**kw):
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (_limits(max_torque=TAU_MAX[:5]), r"max_torque must have one entry per joint \(6\), got 5"),
-        (_limits(max_velocity=np.r_[VEL_MAX, 1.0]), r"max_velocity must have one entry per joint \(6\), got 7"),
+        (_limits(max_torque=TAU_MAX[:5]), r"max_torque must have one entry per joint \(6: shoulder_pan_joint, .*wrist_3_joint\), got 5"),
+        (_limits(max_velocity=np.r_[VEL_MAX, 1.0]), r"max_velocity must have one entry per joint \(6: .*\), got 7"),
         (_limits(armature=[1.0, 2.0]), r"armature must have one entry per joint"),
-        (_limits(max_torque=np.r_[TAU_MAX[:5], 0.0]), r"max_torque must be positive"),
-        (_limits(max_velocity=-VEL_MAX), r"max_velocity must be positive"),
-        (_limits(armature=-ARMATURE), r"armature must be non-negative"),
-        (_limits(max_torque=np.r_[TAU_MAX[:5], np.nan]), r"max_torque must be finite"),
+        (_limits(max_torque=np.r_[TAU_MAX[:5], 0.0]), r"max_torque must be finite and positive .*; got wrist_3_joint = 0$"),
+        (_limits(max_velocity=-VEL_MAX), r"max_velocity must be finite and positive .*shoulder_pan_joint = -2.09"),
+        (_limits(armature=-ARMATURE), r"armature must be finite and non-negative"),
+        (_limits(max_torque=np.r_[TAU_MAX[:5], np.nan]), r"max_torque must be finite .*wrist_3_joint = nan"),
         (_limits(max_torque="abc"), r"max_torque must be a sequence of 6 numbers"),
     ],
 )
@@ -811,7 +832,7 @@ def test_worker_errors_name_the_sample_in_the_whole_batch():
     robot = bandprec.robots.ur10()
     q = torch.tensor([0.0, -1.2, 1.6, -1.97, -1.57, 0.0], dtype=torch.float64).expand(4, 5, 6).clone().requires_grad_()
     for workers in (0, 1):
-        layer = bandprec.DynamicsLayer(robot, dt=0.008, workers=workers)
+        layer = bandprec.DynamicsLayer(robot, dt=0.008, workers=workers, trust_region=None)
         try:
             for bad in (0, 3):
                 q_out, losses = layer(q, q.detach()[:, 0])
@@ -825,3 +846,22 @@ def test_worker_errors_name_the_sample_in_the_whole_batch():
             assert torch.isfinite(q.grad).all()
         finally:
             layer.close()
+
+
+def test_panda_has_seven_arm_joints_and_the_manufacturers_limits():
+    panda = bandprec.robots.panda()
+    assert panda.dof == 7 and panda.joint_names == [f"panda_joint{i}" for i in range(1, 8)]
+    np.testing.assert_array_equal(panda.max_torque, [87, 87, 87, 87, 12, 12, 12])
+    np.testing.assert_array_equal(panda.max_velocity, [2.175] * 4 + [2.61] * 3)
+    assert panda.model.existFrame("panda_hand_tcp")
+    # the locked fingers' mass still counts
+    full = pin.buildModelFromUrdf(str(bandprec.robots.panda_urdf()))
+    assert pin.computeTotalMass(panda.model) == pytest.approx(pin.computeTotalMass(full), rel=1e-12)
+    with pytest.raises(ValueError, match=r"cannot lock \['nope'\]: the model has no such joint; its joints are panda_joint1"):
+        bandprec.Robot.from_urdf(bandprec.robots.panda_urdf(), max_torque=[1] * 7, max_velocity=[1] * 7,
+                                 locked_joints=["nope"])
+    locked = bandprec.Robot.from_urdf(
+        bandprec.robots.panda_urdf(), max_torque=[1] * 7, max_velocity=[1] * 7,
+        locked_joints={"panda_finger_joint1": 0.03, "panda_finger_joint2": 0.03},
+    )
+    assert locked.dof == 7

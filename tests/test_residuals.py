@@ -175,6 +175,7 @@ def test_reference_boundary_rules():
 
 
 def _layer(**kw) -> bandprec.DynamicsLayer:
+    kw.setdefault("trust_region", None)  # the backward of eq. 15 itself; the step control: test_trust_region.py
     return bandprec.DynamicsLayer(robot(), dt=DT, **kw)
 
 
@@ -379,3 +380,30 @@ def test_clip_derivative_is_zero_at_the_kink():
     np.testing.assert_array_equal(bandprec.residuals.clip(x, 0.9)[:2], 0.0)
     np.testing.assert_allclose(bandprec.residuals.clip_derivative(x, 0.9), [0.0, 0.0, 10.0, 10.0], rtol=1e-14, atol=0)
     np.testing.assert_allclose(bandprec.residuals.clip(np.array([1.5]), 0.9), ref_clip(np.array([1.5]), 0.9))
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**31), T=st.integers(2, 12), knots=st.integers(1, 15))
+def test_terminal_braking_is_the_last_velocities_and_its_gradient_is_exact(seed, T, knots):
+    """r_t = v_t/q̇* on the last ``knots`` velocity knots (v_T ≡ 0 adds nothing); the layer's plain gradient of its
+    loss equals central finite differences."""
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-2, 2, (1, T, D))
+    q_start = np.repeat(rng.uniform(-2, 2, (1, 1, D)), 2, axis=1)
+    term = bandprec.TerminalBraking(knots=knots)
+    r = term.residual(ResidualContext(robot(), DT, q, q_start))
+    v = (extended(q[0], q_start[0])[2:] - extended(q[0], q_start[0])[1:-1]) / DT  # v_0..v_T (knots 0..T+1)
+    first = max(0, T - knots)
+    np.testing.assert_allclose(r[0, first:T], v[first:T] / VEL_MAX, rtol=1e-12)
+    assert not r[0, :first].any() and not r[0, T:].any()
+    layer = bandprec.DynamicsLayer(robot(), dt=DT, residuals=[term], precondition=False, trust_region=None)
+    qt = torch.tensor(q, requires_grad=True)
+    _, losses = layer(qt, torch.tensor(q_start))
+    losses["terminal_braking"].sum().backward()
+
+    def loss(x):
+        return 0.5 * float((term.residual(ResidualContext(robot(), DT, x[None], q_start)) ** 2).sum())
+
+    np.testing.assert_allclose(qt.grad.numpy()[0], central_fd(loss, q[0]), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="knots must be a positive integer"):
+        bandprec.TerminalBraking(knots=0)

@@ -16,7 +16,8 @@ from bandprec import tasks
 def clean_registry(monkeypatch):
     monkeypatch.setattr(tasks, "_registry", {})
     monkeypatch.setattr(tasks, "_descriptions", {})
-    monkeypatch.setattr(tasks, "_failed", set())
+    monkeypatch.setattr(tasks, "_failed", {})
+    monkeypatch.setattr(tasks, "_warned_modules", set())
 
 
 def _fake_distribution(root, name, entry_points, modules):
@@ -81,6 +82,9 @@ def test_entry_point_discovery_and_broken_plugin(clean_registry, tmp_path, monke
     assert known["faketoy"] == "a task found through its entry point"
     assert "broken" not in known
     assert type(bandprec.load_task("faketoy")).__name__ == "FakeToy"  # no second warning (error on warnings)
+    with pytest.raises(tasks.UnknownTaskError, match=r"the plugin of task 'broken' failed to load: ImportError: "
+                                                     "this plugin is broken on purpose"):
+        bandprec.load_task("broken")
     for mod in ("fake_toy_plugin", "fake_broken_plugin"):
         sys.modules.pop(mod, None)
 

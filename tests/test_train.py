@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 
@@ -113,6 +114,22 @@ def test_resume_refuses_a_changed_config(tmp_path):
     tr.train(_config(steps=2), tmp_path / "run", progress=False)
     with pytest.raises(tr.CheckpointError, match=r"differs from the run's in \['lr'\]"):
         tr.train(_config(steps=4, lr=1e-3), tmp_path / "run", resume=True, progress=False)
+
+
+def test_extending_a_cosine_run_is_refused_rather_than_jumping(tmp_path):
+    """--resume --steps N on a cosine run would restart its decay on another curve (8e-8 → 4e-4 seen): refused."""
+    tr.train(_config(steps=4, lr_schedule="cosine"), tmp_path / "run", progress=False)
+    with pytest.raises(tr.CheckpointError, match="cosine schedule spans its 4 steps"):
+        tr.train(_config(steps=8, lr_schedule="cosine"), tmp_path / "run", resume=True, progress=False)
+    # a step schedule extends: its learning rate at a step does not depend on the run's length
+    tr.train(_config(steps=4), tmp_path / "step", progress=False)
+    assert tr.train(_config(steps=6), tmp_path / "step", resume=True, progress=False).step == 6
+
+
+def test_config_records_the_task_options_in_full(tmp_path):
+    tr.train(_config(steps=2), tmp_path / "run", progress=False)
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["task_options"] == {"knots": 6}  # the toy task's defaults, though the config set none
 
 
 def test_corrupt_and_untrusted_checkpoints_are_refused(tmp_path):

@@ -18,25 +18,43 @@ from . import band, dynamics, metrics, robots, stencil, tasks, workers
 from .band import NotPositiveDefiniteError
 from .kinematics import Kinematics
 from .layer import DynamicsLayer, StartGradient
-from .residuals import Residual, ResidualContext, RowScaled, TorqueEffort, TorqueLimit, VelocityLimit, default_residuals
+from .residuals import (
+    Residual,
+    ResidualContext,
+    RowScaled,
+    TerminalBraking,
+    TorqueEffort,
+    TorqueLimit,
+    VelocityLimit,
+    default_residuals,
+)
 from .robot import Robot
+from .solver import Solution, solve
+from .task_terms import FrameAxis, FramePosition, FrameVelocity
 from .tasks import Task, Trajectory, available_tasks, load_task, register_task
+from .trust_region import TrustRegion
 
 __version__ = "0.1.0"
 
 __all__ = [
     "DynamicsLayer",
+    "FrameAxis",
+    "FramePosition",
+    "FrameVelocity",
     "Kinematics",
     "NotPositiveDefiniteError",
     "Residual",
     "ResidualContext",
     "Robot",
     "RowScaled",
+    "Solution",
     "StartGradient",
     "Task",
+    "TerminalBraking",
     "TorqueEffort",
     "TorqueLimit",
     "Trajectory",
+    "TrustRegion",
     "VelocityLimit",
     "available_tasks",
     "band",
@@ -46,6 +64,7 @@ __all__ = [
     "metrics",
     "register_task",
     "robots",
+    "solve",
     "stencil",
     "tasks",
     "workers",

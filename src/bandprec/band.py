@@ -23,25 +23,27 @@ __all__ = [
     "dense_to_band",
     "gauss_newton",
     "gradient",
+    "lower_band",
+    "matvec",
     "solve",
 ]
 
 
 class NotPositiveDefiniteError(np.linalg.LinAlgError):
-    """The band Cholesky factorization of batch element ``sample`` failed."""
+    """The band Cholesky factorization of batch element ``sample`` failed; ``reason`` says why, if known."""
 
-    def __init__(self, sample: int, minor: int, size: int) -> None:
+    def __init__(self, sample: int, minor: int, size: int, reason: str = "") -> None:
         self.sample = sample
         self.minor = minor
         self.size = size
+        self.reason = reason
         super().__init__(
             f"the Gauss-Newton matrix of batch element {sample} is not positive definite "
-            f"(leading minor {minor} of {size}); give the torque term a positive weight "
-            "or the layer a positive damping"
+            f"(leading minor {minor} of {size})" + (f": {reason}" if reason else "")
         )
 
     def __reduce__(self) -> tuple:
-        return (type(self), (self.sample, self.minor, self.size))
+        return (type(self), (self.sample, self.minor, self.size, self.reason))
 
 
 #: One block stencil of H's sum: (blocks ``[B, rows, m, S, d]``, weights or coefficients
@@ -129,7 +131,7 @@ def solve(ab: np.ndarray, rhs: np.ndarray, *, damping: float = 0.0) -> np.ndarra
     size = ab.shape[1]
     out = np.empty(rhs.shape)
     for b in range(ab.shape[0]):
-        band = ab[b].T.copy(order="F")
+        band = lower_band(ab[b])
         if damping:
             band[0] += damping
         _, x, info = lapack.dpbsv(band, rhs[b], lower=1, overwrite_ab=1)
@@ -139,6 +141,22 @@ def solve(ab: np.ndarray, rhs: np.ndarray, *, damping: float = 0.0) -> np.ndarra
             raise RuntimeError(f"dpbsv: illegal value in argument {-info}")
         out[b] = x
     return out
+
+
+def matvec(ab: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """H_b x_b for every b: ``ab`` ``[B, N, u+1]`` in band storage, ``x`` ``[B, N]``."""
+    size = ab.shape[1]
+    y = ab[:, :, 0] * x
+    for r in range(1, min(ab.shape[2], size)):
+        lower = ab[:, : size - r, r]  # H[j + r, j] for j = 0..N − r − 1
+        y[:, r:] += lower * x[:, : size - r]
+        y[:, : size - r] += lower * x[:, r:]
+    return y
+
+
+def lower_band(ab: np.ndarray) -> np.ndarray:
+    """One matrix ``[N, u+1]`` of band storage as LAPACK's lower band array ``AB`` (``[u+1, N]``, a Fortran-ordered copy)."""
+    return ab.T.copy(order="F")
 
 
 def band_to_dense(ab: np.ndarray) -> np.ndarray:

@@ -80,7 +80,20 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _default_steps() -> str:
+    """The installed tasks' default run lengths, for ``train --help``."""
+    from . import tasks
+    from .train import TrainConfig
+
+    tasks.available_tasks()
+    fallback = TrainConfig.__dataclass_fields__["steps"].default
+    lengths = [f"{n} {getattr(f, 'default_train', {}).get('steps', fallback)}" for n, f in sorted(tasks._registry.items())]
+    return ", ".join(lengths) if lengths else f"{fallback}"
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from .tasks import plugin_failed
+
     parser = argparse.ArgumentParser(
         prog="bandprec", description="Learn robot trajectories from the model-based trajectory loss."
     )
@@ -93,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train a task", description="Train a task; writes a run directory.")
     p.add_argument("task", help="task name (see: bandprec tasks)")
-    p.add_argument("--steps", type=int, help="number of optimizer steps")
+    p.add_argument("--steps", type=int, help=f"number of optimizer steps (default: the task's; {_default_steps()})")
     p.add_argument("--config", help="JSON or TOML file with TrainConfig fields")
     p.add_argument("--out", help="run directory (default: runs/TASK)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
@@ -119,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             ep.load()(sub)
         except Exception as exc:  # a broken plugin must not take the command down
-            warnings.warn(f"bandprec: command plugin {ep.name!r} ({ep.value}) failed to load: {exc!r}", stacklevel=2)
+            plugin_failed("command", ep.name, ep.value, exc)
     return parser
 
 
@@ -130,12 +143,21 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _one_line_warning(message: Warning | str, category: type[Warning], *args: object, **kwargs: object) -> str:
+    return f"bandprec: warning: {message}\n"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``bandprec`` command; returns the exit code."""
+    warnings.formatwarning = _one_line_warning  # a command's warnings are one line each, without source lines
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:  # the reader of our output went away (`bandprec eval … | head`): not an error
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes stdout at exit
+        return 0
     except KeyboardInterrupt:
         print("bandprec: interrupted", file=sys.stderr)
         return 130

@@ -70,7 +70,7 @@ def plot_run(run_dir: str | os.PathLike[str], out: str | os.PathLike[str] | None
     steps = log["step"]
     window = max(1, len(steps) // 100)
     weights = {k[2:]: v for k, v in log.items() if k.startswith("w_")}
-    terms = [k for k in log if k not in ("step", "lr", "total", "time") and not k.startswith(("w_", "x_")) and log[k].any()]
+    terms = [k for k in log if k not in ("step", "lr", "total", "time") and not k.startswith(("w_", "x_", "step_")) and log[k].any()]
     fig, axes = plt.subplots(4, 1, figsize=(9, 12), sharex=True)
     axes[0].plot(steps, _smooth(log["total"], window), color="k", lw=1.5, label="total")
     for k in terms:

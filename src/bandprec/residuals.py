@@ -9,6 +9,7 @@ stencil widens the band of the Gauss–Newton matrix accordingly.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -21,6 +22,7 @@ __all__ = [
     "Residual",
     "ResidualContext",
     "RowScaled",
+    "TerminalBraking",
     "TorqueEffort",
     "TorqueLimit",
     "VelocityLimit",
@@ -44,6 +46,8 @@ class ResidualContext:
     """A batch of trajectories with its boundary knots, and the quantities terms share (cached).
 
     ``q`` is ``[B, T, D]`` (q_1..q_T), ``q_start`` ``[B, 2, D]`` (q_{-1}, q_0), both float64.
+    ``data`` holds per-sample task data for task residual terms (arrays ``[B, ...]``, e.g. a
+    target position and a time), as passed to the layer's ``data`` argument.
     """
 
     def __init__(
@@ -54,20 +58,33 @@ class ResidualContext:
         q_start: np.ndarray,
         *,
         threads: int | None = None,
+        data: Mapping[str, np.ndarray] | None = None,
     ) -> None:
         self.robot = robot
         self.dt = float(dt)
         self.q = q
         self.q_start = q_start
         self.threads = threads
+        self.data: dict[str, np.ndarray] = dict(data or {})
         self._cache: dict[object, np.ndarray] = {}
 
-    def subset(self, samples: slice) -> ResidualContext:
-        """The context of a share of the batch, keeping what was computed already."""
+    def subset(self, samples: slice | np.ndarray) -> ResidualContext:
+        """The context of some of the samples (a slice or indices), keeping what was computed already."""
         sub = ResidualContext(
-            self.robot, self.dt, self.q[samples], self.q_start[samples], threads=self.threads)
-        sub._cache = {k: v[samples] if v.shape[0] == self.batch else v for k, v in self._cache.items()}
+            self.robot, self.dt, self.q[samples], self.q_start[samples], threads=self.threads,
+            data={k: v[samples] for k, v in self.data.items()},
+        )
+        sub._cache = {  # arrays per sample are cut, shared ones kept; anything else is recomputed
+            k: v[samples] if v.shape[0] == self.batch else v for k, v in self._cache.items() if isinstance(v, np.ndarray)
+        }
         return sub
+
+    def shifted(self, step: np.ndarray) -> ResidualContext:
+        """The context of q + ``step`` (``[B, T, D]``) that keeps this one's Jacobian bases ∂τ/∂q and
+        ∂v/∂q: residuals are computed anew, Jacobians are linearized at q with the new rows' scales."""
+        ahead = ResidualContext(self.robot, self.dt, self.q + step, self.q_start, threads=self.threads, data=self.data)
+        ahead._cache = {k: self._cache[k] for k in ("dtau", "dv") if k in self._cache}
+        return ahead
 
     @property
     def batch(self) -> int:
@@ -213,6 +230,32 @@ class VelocityLimit:
         v = ctx.velocity()
         vmax = ctx.robot.max_velocity
         scale = clip_derivative(np.abs(v) / vmax, self.fraction) * np.sign(v) / vmax
+        return RowScaled(scale, ctx.difference_jacobian())
+
+
+class TerminalBraking:
+    """v_t/q̇* for the last ``knots`` knots (t = T − knots .. T − 1): asks the robot to slow down before the
+    end, where q_{T+1} = q_T stops it within one knot (docs/robots.md). Not in the paper."""
+
+    name = "terminal_braking"
+    offsets = (0, 1)
+
+    def __init__(self, knots: int = 25) -> None:
+        if isinstance(knots, bool) or not isinstance(knots, int) or knots < 1:
+            raise ValueError(f"knots must be a positive integer (the last knots to brake over), got {knots!r}")
+        self.knots = knots
+
+    def _rows(self, ctx: ResidualContext) -> np.ndarray:
+        """[T+1, 1]: 1 on the braking rows (the last ``knots`` velocities; v_T ≡ 0 adds nothing)."""
+        rows = np.zeros((ctx.knots, 1))
+        rows[max(0, ctx.knots - 1 - self.knots) : ctx.knots - 1] = 1.0
+        return rows
+
+    def residual(self, ctx: ResidualContext) -> np.ndarray:
+        return self._rows(ctx) * ctx.velocity() / ctx.robot.max_velocity
+
+    def jacobian(self, ctx: ResidualContext) -> RowScaled:
+        scale = np.broadcast_to(self._rows(ctx) / ctx.robot.max_velocity, ctx.velocity().shape)
         return RowScaled(scale, ctx.difference_jacobian())
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -11,20 +11,22 @@ import pinocchio as pin
 __all__ = ["Robot"]
 
 
-def _vector(name: str, value: Sequence[float] | np.ndarray, size: int, *, positive: bool) -> np.ndarray:
-    """A float64 copy of ``value`` checked to have ``size`` finite (positive or non-negative) entries."""
+def _vector(name: str, value: Sequence[float] | np.ndarray, joints: Sequence[str], *, positive: bool) -> np.ndarray:
+    """A float64 copy of ``value`` checked to have one finite (positive or non-negative) entry per joint."""
+    size = len(joints)
     try:
         arr = np.array(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be a sequence of {size} numbers, got {value!r}") from exc
     if arr.shape != (size,):
-        raise ValueError(f"{name} must have one entry per joint ({size}), got {arr.shape[0]}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
-    if positive and not np.all(arr > 0):
-        raise ValueError(f"{name} must be positive, got {arr.tolist()}")
-    if not positive and not np.all(arr >= 0):
-        raise ValueError(f"{name} must be non-negative, got {arr.tolist()}")
+        raise ValueError(
+            f"{name} must have one entry per joint ({size}: {', '.join(joints)}), got {arr.shape[0]}"
+        )
+    bad = ~np.isfinite(arr) | ((arr <= 0) if positive else (arr < 0))
+    if bad.any():
+        kind = "positive" if positive else "non-negative"
+        listing = ", ".join(f"{joints[i]} = {arr[i]:g}" for i in np.flatnonzero(bad))
+        raise ValueError(f"{name} must be finite and {kind} for every joint; got {listing}")
     return arr
 
 
@@ -59,11 +61,11 @@ class Robot:
             raise ValueError("the model has no degrees of freedom")
         self.model: pin.Model = pin.Model(model)
         self.name: str = name or model.name or "robot"
-        dof = model.nv
-        self.max_torque: np.ndarray = _vector("max_torque", max_torque, dof, positive=True)
-        self.max_velocity: np.ndarray = _vector("max_velocity", max_velocity, dof, positive=True)
+        joints = self.joint_names
+        self.max_torque: np.ndarray = _vector("max_torque", max_torque, joints, positive=True)
+        self.max_velocity: np.ndarray = _vector("max_velocity", max_velocity, joints, positive=True)
         if armature is not None:
-            self.model.armature = _vector("armature", armature, dof, positive=False)
+            self.model.armature = _vector("armature", armature, joints, positive=False)
         self.data: pin.Data = self.model.createData()
         self._pool: pin.ModelPool | None = None
 
@@ -75,8 +77,16 @@ class Robot:
         max_torque: Sequence[float] | np.ndarray,
         max_velocity: Sequence[float] | np.ndarray,
         armature: Sequence[float] | np.ndarray | None = None,
+        locked_joints: Sequence[str] | Mapping[str, float] = (),
+        name: str | None = None,
     ) -> Robot:
-        """Load a fixed-base robot from a URDF file."""
+        """Load a fixed-base robot from a URDF file.
+
+        ``locked_joints`` names joints to remove (Pinocchio's ``buildReducedModel``), e.g. a
+        gripper's fingers: a sequence locks them at 0 (or their lower limit where 0 lies
+        outside the range), a mapping at the given positions. The limits and the armature are
+        then given for the remaining joints, in the order of :attr:`joint_names`.
+        """
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise ValueError(f"URDF file not found: {path}")
@@ -84,7 +94,9 @@ class Robot:
             model = pin.buildModelFromUrdf(path)
         except (ValueError, RuntimeError) as exc:
             raise ValueError(f"{path} is not a valid URDF file: {str(exc).splitlines()[0]}") from None
-        return cls(model, max_torque=max_torque, max_velocity=max_velocity, armature=armature)
+        if locked_joints:
+            model = _reduced(model, locked_joints)
+        return cls(model, max_torque=max_torque, max_velocity=max_velocity, armature=armature, name=name)
 
     @property
     def dof(self) -> int:
@@ -126,3 +138,26 @@ class Robot:
 
     def __repr__(self) -> str:
         return f"Robot({self.name!r}, dof={self.dof})"
+
+
+def _reduced(model: pin.Model, locked: Sequence[str] | Mapping[str, float]) -> pin.Model:
+    """``model`` with the ``locked`` joints fixed (at the given positions, else 0 clipped to their range)."""
+    names = list(model.names)[1:]
+    positions = dict(locked) if isinstance(locked, Mapping) else {str(j): None for j in locked}
+    unknown = [j for j in positions if j not in names]
+    if unknown:
+        raise ValueError(f"cannot lock {unknown}: the model has no such joint; its joints are {', '.join(names)}")
+    q = pin.neutral(model)
+    ids = []
+    for joint, value in positions.items():
+        jid = model.getJointId(joint)
+        jmodel = model.joints[jid]
+        if jmodel.nq != 1:
+            raise ValueError(f"cannot lock joint {joint!r}: only one-degree-of-freedom joints can be locked")
+        i = jmodel.idx_q
+        low, high = model.lowerPositionLimit[i], model.upperPositionLimit[i]
+        q[i] = float(np.clip(0.0, low, high)) if value is None else float(value)
+        ids.append(jid)
+    if len(ids) == len(names):
+        raise ValueError("cannot lock every joint: the robot would have no degree of freedom left")
+    return pin.buildReducedModel(model, ids, q)

@@ -121,6 +121,12 @@ class Task(ABC):
         """The dynamics layer's residual terms; ``None`` (default): the paper's three (eqs. 7, 9, 10)."""
         return None
 
+    def task_residuals(self) -> list[Residual]:
+        """Task-loss terms in residual form to add to the layer (e.g. :class:`bandprec.FramePosition`
+        with ``gradient=False``: the curvature of a task term in H). They read ``trajectory.extras``
+        as their data; every one needs a weight in :meth:`weights`. Default: none."""
+        return []
+
     def param_groups(self, model: nn.Module) -> list[dict[str, Any]]:
         """Optimizer parameter groups; a group's ``lr_scale`` multiplies the trainer's learning rate."""
         return [{"params": list(model.parameters())}]
@@ -144,7 +150,18 @@ TaskFactory = Callable[..., Task]
 
 _registry: dict[str, TaskFactory] = {}
 _descriptions: dict[str, str] = {}
-_failed: set[str] = set()  # entry points that failed to load (warned about once)
+_failed: dict[str, str] = {}  # task name → why its plugin failed to load (warned about once)
+_warned_modules: set[str] = set()  # plugin modules already warned about (a task and a command share one)
+
+
+def plugin_failed(kind: str, name: str, value: str, exc: BaseException) -> str:
+    """Warn once per plugin module that an entry point failed to load; returns the reason, one line."""
+    reason = f"{type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}".rstrip(": ")
+    module = value.split(":", 1)[0]
+    if module not in _warned_modules:
+        _warned_modules.add(module)
+        warnings.warn(f"{kind} plugin {name!r} ({value}) failed to load ({reason}); it is skipped", stacklevel=3)
+    return reason
 
 
 class UnknownTaskError(ValueError):
@@ -163,13 +180,12 @@ def register_task(name: str, factory: TaskFactory, *, description: str | None = 
 
 def _discover() -> None:
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name in _registry or ep.value in _failed:
+        if ep.name in _registry or ep.name in _failed:
             continue
         try:
             factory = ep.load()
         except Exception as exc:  # a broken plugin must not take the others down
-            _failed.add(ep.value)
-            warnings.warn(f"bandprec: task plugin {ep.name!r} ({ep.value}) failed to load: {exc!r}", stacklevel=3)
+            _failed[ep.name] = plugin_failed("task", ep.name, ep.value, exc)
             continue
         register_task(ep.name, factory)
 
@@ -184,6 +200,8 @@ def load_task(name: str, **options: Any) -> Task:
     """A new instance of the task ``name`` with ``options``."""
     known = available_tasks()
     if name not in _registry:
+        if name in _failed:
+            raise UnknownTaskError(f"the plugin of task {name!r} failed to load: {_failed[name]}")
         listing = ", ".join(known) or "none"
         raise UnknownTaskError(f"unknown task {name!r}; known tasks: {listing}")
     task = _registry[name](**options)

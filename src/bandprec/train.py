@@ -8,6 +8,7 @@ the checkpoint and gives the same numbers as an uninterrupted run with the same 
 
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import json
@@ -21,12 +22,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
 from .band import NotPositiveDefiniteError
 from .layer import DynamicsLayer
+from .residuals import default_residuals
 from .tasks import Task, load_task
+from .trust_region import TrustRegion
 
 __all__ = [
     "CheckpointError",
@@ -40,6 +44,10 @@ __all__ = [
     "save_atomic",
     "train",
 ]
+
+#: A step whose loss exceeds this multiple of the median over the last BLOWUP_WINDOW steps stops the run.
+BLOWUP_FACTOR = 1e3
+BLOWUP_WINDOW = 100
 
 CHECKPOINT = "checkpoint.pt"
 FINAL_MODEL = "model.pt"
@@ -71,7 +79,8 @@ class TrainConfig:
     checkpoint_every: int = 100
     seed: int = 0
     precondition: bool = True
-    damping: float = 0.0
+    damping: float = 0.0  # the smallest λ with the trust region; the fixed λ without one
+    trust_radius: float | None = 0.1  # rad per knot (bandprec.TrustRegion); null: fixed damping
     start_gradient: str = "none"
     torque_limit_fraction: float = 0.9
     velocity_limit_fraction: float = 0.9
@@ -109,6 +118,10 @@ class TrainConfig:
             (_is_int(self.seed), f"seed must be an integer, got {self.seed!r}"),
             (isinstance(self.precondition, bool), "precondition must be true or false"),
             (_is_num(self.damping) and self.damping >= 0, f"damping must be non-negative, got {self.damping!r}"),
+            (
+                self.trust_radius is None or (_is_num(self.trust_radius) and self.trust_radius > 0),
+                f"trust_radius must be a positive number of radians per knot or null, got {self.trust_radius!r}",
+            ),
             (self.start_gradient in ("none", "exact"), f"start_gradient must be none or exact, got {self.start_gradient!r}"),
             (_is_int(self.workers) and self.workers >= 0, f"workers must be a non-negative integer, got {self.workers!r}"),
             (hasattr(torch.optim, str(self.optimizer)), f"optimizer must name a torch.optim class, got {self.optimizer!r}"),
@@ -137,7 +150,13 @@ def resolve_config(data: Mapping[str, Any]) -> TrainConfig:
     if not isinstance(options, dict):
         raise ValueError("task_options must be a mapping")
     task = load_task(data["task"], **options)
-    return TrainConfig.from_dict({**dict(task.default_train), **dict(data)})
+    # the task's options in full, defaults included, so that config.json records what was trained
+    return TrainConfig.from_dict({**dict(task.default_train), **dict(data), "task_options": _plain(task.options)})
+
+
+def _plain(options: Mapping[str, Any]) -> dict[str, Any]:
+    """A JSON-compatible copy of task options (tuples become lists, as JSON would read them back)."""
+    return json.loads(json.dumps(dict(options)))
 
 
 def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -156,16 +175,18 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def build_layer(task: Task, config: TrainConfig) -> DynamicsLayer:
-    """The dynamics layer of a run."""
+    """The dynamics layer of a run: the task's residual terms (or the paper's three) and its task residuals."""
+    terms = task.residuals()
+    if terms is None:
+        terms = default_residuals(config.torque_limit_fraction, config.velocity_limit_fraction)
     return DynamicsLayer(
         task.robot,
         dt=task.dt,
-        torque_limit_fraction=config.torque_limit_fraction,
-        velocity_limit_fraction=config.velocity_limit_fraction,
+        residuals=list(terms) + list(task.task_residuals()),
         damping=config.damping,
+        trust_region=None if config.trust_radius is None else TrustRegion(radius=config.trust_radius),
         start_gradient=config.start_gradient,  # type: ignore[arg-type]
         precondition=config.precondition,
-        residuals=task.residuals(),
         workers=config.workers,
     )
 
@@ -254,7 +275,7 @@ class _StopRequest:
                 signal.signal(sig, old)
 
 
-def _prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> dict[str, Any] | None:
+def _prepare_run_dir(run_dir: Path, config: TrainConfig, task: Task, resume: bool) -> dict[str, Any] | None:
     """Create the run directory, or check it for a resume; returns the checkpoint to resume from."""
     ckpt_path = run_dir / CHECKPOINT
     if resume:
@@ -262,9 +283,17 @@ def _prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool) -> dict[s
             raise CheckpointError(f"{run_dir} holds no run to resume (no {CONFIG})")
         saved = json.loads((run_dir / CONFIG).read_text())
         mine = config.to_dict()
+        # a run of an older version recorded only the options it set: compare with the defaults filled in
+        saved["task_options"] = _plain({**task.default_options, **saved.get("task_options", {})})
+        mine["task_options"] = _plain({**task.default_options, **mine["task_options"]})
         differ = sorted(k for k in mine if k != "steps" and saved.get(k) != mine[k])
         if differ:
             raise CheckpointError(f"the config differs from the run's in {differ}; only steps may change on resume")
+        if config.lr_schedule == "cosine" and saved.get("steps") != config.steps:
+            raise CheckpointError(
+                f"the run's cosine schedule spans its {saved.get('steps')} steps; with --steps {config.steps} the "
+                "learning rate would jump to another curve. Resume with the run's steps, or train a new run"
+            )
         return load_checkpoint(ckpt_path) if ckpt_path.exists() else None
     if ckpt_path.exists() or (run_dir / FINAL_MODEL).exists():
         raise CheckpointError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
@@ -341,7 +370,7 @@ def train(
     config.validate()
     run_dir = Path(run_dir)
     task = load_task(config.task, **config.task_options)
-    checkpoint = _prepare_run_dir(run_dir, config, resume)
+    checkpoint = _prepare_run_dir(run_dir, config, task, resume)
     _write_config(run_dir, config)
 
     torch.manual_seed(config.seed)
@@ -380,6 +409,7 @@ def train(
 
         bar = tqdm(total=config.steps, initial=start, desc=f"train {config.task}", unit="step", dynamic_ncols=True)
     step = start
+    recent: collections.deque[float] = collections.deque(maxlen=BLOWUP_WINDOW)
     t0 = time.perf_counter()
     try:
         with stop.installed():
@@ -388,6 +418,7 @@ def train(
                 for g in optimizer.param_groups:
                     g["lr"] = config.lr * factor * g.get("lr_scale", 1.0)
                 row = _train_step(task, model, layer, optimizer, generator, config, step)
+                _check_blowup(recent, row["total"], step + 1)
                 step += 1
                 task.after_step(step, row, optimizer)
                 extra = {f"x_{k}": float(v) for k, v in task.log_values(model).items()}
@@ -412,6 +443,16 @@ def train(
     return RunResult(run_dir, task, model, step, interrupted=stop.requested)
 
 
+def _check_blowup(recent: collections.deque[float], total: float, step: int) -> None:
+    """Stop where the loss jumps far above its recent median: the optimizer's steps are too large."""
+    if recent and total > BLOWUP_FACTOR * float(np.median(recent)):
+        raise FloatingPointError(
+            f"training diverged at step {step}: the loss {total:.3g} is over {BLOWUP_FACTOR:g} times its median "
+            f"{float(np.median(recent)):.3g} over the last {len(recent)} steps; lower the learning rate"
+        )
+    recent.append(total)
+
+
 def _train_step(
     task: Task,
     model: nn.Module,
@@ -423,7 +464,9 @@ def _train_step(
 ) -> dict[str, float]:
     inputs = task.sample(config.batch_size, generator)
     trajectory = model(inputs)
-    q_out, dyn = layer(trajectory.q, trajectory.q_start)
+    if not (torch.isfinite(trajectory.q).all() and torch.isfinite(trajectory.q_start).all()):
+        raise FloatingPointError(f"the model's trajectory became non-finite at step {step + 1}; lower the learning rate")
+    q_out, dyn = layer(trajectory.q, trajectory.q_start, data=trajectory.extras)
     terms = {**dyn, **task.loss_terms(inputs, trajectory, q_out)}
     weights = task.weights(step)
     missing = set(terms) - set(weights)
@@ -445,14 +488,20 @@ def _train_step(
         torch.nn.utils.clip_grad_norm_(params, config.clip_grad_norm)
     optimizer.step()
     row = {"total": float(total.detach())}
-    row.update({k: float(v.detach().mean()) for k, v in terms.items()})
+    row.update({k: float(v.detach().mean()) for k, v in terms.items() if k not in layer.curvature_only})
     row.update({f"w_{k}": float(w) for k, w in weights.items()})
+    steps = layer.last_steps
+    if steps is not None:  # the step control: how many samples the trust region bounded, and their damping
+        row["step_bounded"] = float(steps.bounded.mean())
+        row["step_damping"] = float(np.median(steps.damping))
     return row
 
 
 def _postfix(row: Mapping[str, float]) -> str:
     skip = {"step", "lr", "time"}
-    return " ".join(f"{k}={v:.3g}" for k, v in row.items() if k not in skip and not k.startswith(("w_", "x_")))
+    return " ".join(
+        f"{k}={v:.3g}" for k, v in row.items() if k not in skip and not k.startswith(("w_", "x_", "step_"))
+    )
 
 
 def load_run(run_dir: str | os.PathLike[str]) -> tuple[TrainConfig, Task, nn.Module]:

@@ -56,7 +56,11 @@ def test_loss_terms_and_weights():
     assert set(terms) == {"position", "orientation"} and terms["position"].shape == (2,)
     pos = task.kinematics.position(traj.q[:, 4:], "tool0")  # knots 5..10
     torch.testing.assert_close(terms["position"], (pos - inputs[:, None, :3]).square().sum(-1).mean(1))
-    assert set(task.weights(0)) == {"torque", "torque_limit", "velocity_limit", "position", "orientation"}
+    assert set(task.weights(0)) == {"torque", "torque_limit", "velocity_limit", "position", "orientation",
+                                    "position_curvature"}
+    assert task.task_residuals() == []  # the curvature twin stands for the last knot only (reach_time None)
+    twin, = Reaching(knots=10, reach_time=None).task_residuals()
+    assert twin.name == "position_curvature" and not twin.gradient
     with pytest.raises(ValueError, match="reach_time must lie within"):
         Reaching(knots=10, reach_time=1.0)
 
@@ -82,3 +86,22 @@ def test_short_run_reduces_the_loss(tmp_path):
     with open(tmp_path / "run" / "log.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 60 and all(float(r["total"]) > 0 for r in rows)
+
+
+def test_panda_reaching_trains_with_the_defaults(tmp_path):
+    """A 7-joint robot (the Panda, fingers locked) trains with the layer's defaults: no damping chosen."""
+    config = tr.resolve_config(
+        {"task": "reaching", "steps": 60, "workers": 0, "task_options": {"robot": "panda", "knots": 20, "hidden": 32}}
+    )
+    assert config.damping == 0.0 and config.trust_radius is not None
+    tr.train(config, tmp_path / "run", progress=False)
+    _config, task, model = tr.load_run(tmp_path / "run")
+    assert task.robot.dof == 7 and task.frame_name == "panda_hand_tcp"
+    before = task.evaluate(task.build_model(), task.test_inputs())["position_error_mean_mm"]
+    after = task.evaluate(model, task.test_inputs())["position_error_mean_mm"]
+    assert after < 0.75 * before, (before, after)
+
+
+def test_unknown_robot_is_named():
+    with pytest.raises(ValueError, match=r"robot must be one of \['panda', 'ur10'\]"):
+        Reaching(robot="kuka")

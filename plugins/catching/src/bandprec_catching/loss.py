@@ -45,17 +45,18 @@ def catch_terms(
 
 def balance(
     kin: Kinematics, frame: int, q: torch.Tensor, q_start: torch.Tensor, t_catch: torch.Tensor, dt: float,
-    cos_theta_max: float, fraction: float,
+    cos_theta_max: float, fraction: float, exact: bool = False,
 ) -> torch.Tensor:
     """The balance penalty of eq. 23, ``[B]``, summed over the knots ⌈t_catch⌉..T.
 
     The reaction force per mass F/m = p̈ − g (eq. 20) comes from the Cartesian second
     difference of f (eq. 21) with the gradient stopped; the gradient flows through R_z
-    in cos θ = Fᵀ R_z / ‖F‖ (eq. 22) only.
+    in cos θ = Fᵀ R_z / ‖F‖ (eq. 22) only, as in the paper. ``exact``: the gradient also
+    flows through F (the same value; for per-instance solves of the loss itself).
     """
     knots = torch.cat([q_start[:, None], q], dim=1)  # knots 0..T
     position, rotation = kin.placement(knots, frame)
-    with torch.no_grad():
+    with torch.set_grad_enabled(exact and torch.is_grad_enabled()):
         p = torch.cat([position, position[:, -1:]], dim=1)  # f(q_{T+1}) = f(q_T)
         accel = (p[:, 2:] + p[:, :-2] - 2 * p[:, 1:-1]) / dt**2  # knots 1..T
         force = accel - torch.tensor(GRAVITY, dtype=q.dtype)

@@ -20,7 +20,10 @@ from .ball import sample_throws
 from .networks import CatchingModel
 from .scene import BALL_FRAME, SceneConfig, robot
 
-__all__ = ["START", "Catching"]
+__all__ = ["CURVATURE", "START", "Catching"]
+
+#: The loss terms whose curvature the layer's H holds (``task_curvature``), and the names of their twins.
+CURVATURE = {"position": "position_curvature", "velocity": "velocity_curvature", "rotation": "rotation_curvature"}
 
 #: The default (and initial) start configuration: the ball centre at the middle of the target box
 #: (1.0, 0.3, 0.05) m, the bat axis against the mean ball velocity (found by a small IK solve).
@@ -58,15 +61,18 @@ class Catching(Task):
         # faces lie inside the training distribution (docs/catching.md)
         "sample_margin": 0.1,
         "scene": {},  # SceneConfig fields to change, e.g. {"r_ball": 0.0375}
+        # the Gauss–Newton curvature of the position, velocity and rotation terms (eqs. 16–18) in the
+        # layer's H (curvature only: the gradient stays the torch loss's); false: H of the dynamics alone
+        "task_curvature": True,
     }
-    # The paper's schedule (Sec. 5.4: 8000 steps, SGD 5e-4, × 0.9 every 100 steps) with the
-    # changes that it needs here (docs/catching.md; configs/catching_paper.json is the original):
-    # damping 3 (else the first steps diverge), × 0.9 every 1000 steps and 12 000 steps; and the
-    # velocity-limit term of training starts at 80 % of q̇* instead of 90 % (eq. 10's c), which
-    # keeps every test-grid trajectory within the limits (the test loss keeps the paper's 90 %).
+    # The paper's recipe (Sec. 5.4: plain SGD at 5e-4, × 0.9 every 100 steps, 8000 steps) trains with the
+    # layer's default step control, but its learning rate has decayed to 7e-5 by step 2000, before the velocity
+    # and balance terms are blended in (docs/catching.md; configs/catching_paper.json is that recipe). The default
+    # decays × 0.9 every 300 steps over 6000 steps, and the velocity-limit term of training starts at 80 % of
+    # q̇* instead of 90 % (eq. 10's c), a margin for the network's approximation error (the test loss keeps 90 %).
     default_train: Mapping[str, Any] = {
-        "steps": 12000, "batch_size": 16, "optimizer": "SGD", "lr": 5e-4, "lr_decay": 0.9, "lr_decay_every": 1000,
-        "damping": 3.0, "velocity_limit_fraction": 0.8,
+        "steps": 6000, "batch_size": 16, "optimizer": "SGD", "lr": 5e-4, "lr_decay": 0.9, "lr_decay_every": 300,
+        "velocity_limit_fraction": 0.8,
     }
 
     def __init__(self, **options: Any) -> None:
@@ -101,12 +107,17 @@ class Catching(Task):
         )
 
     def loss_terms(self, inputs: torch.Tensor, trajectory: Trajectory, q_out: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.task_terms(trajectory, q_out)
+
+    def task_terms(self, trajectory: Trajectory, q_out: torch.Tensor, *, exact: bool = False) -> dict[str, torch.Tensor]:
+        """The unweighted terms of eq. 24 and the footnote's and mount terms on ``q_out``; ``exact``: the
+        balance term's gradient also flows through the reaction force (``loss.balance``)."""
         start = trajectory.q_start if trajectory.q_start.ndim == 2 else trajectory.q_start[:, 1]
         x = trajectory.extras
         terms = loss.catch_terms(self.kinematics, self.frame, q_out, start, x, self.dt, float(self.options["velocity_factor"]))
         terms["balance"] = loss.balance(
             self.kinematics, self.frame, q_out, start, x["t_catch"], self.dt,
-            self.scene.cos_theta_max, float(self.options["balance_fraction"]),
+            self.scene.cos_theta_max, float(self.options["balance_fraction"]), exact=exact,
         )
         low, high = self.options["shoulder_lift_range"]
         terms["shoulder_lift"] = loss.shoulder_lift(q_out, float(low), float(high))
@@ -117,15 +128,32 @@ class Catching(Task):
         )
         return terms
 
+    def task_residuals(self) -> list[bandprec.Residual]:
+        """Curvature-only twins of eqs. 16–18 (``task_curvature``): the layer's H becomes the
+        Gauss–Newton matrix of the dynamics and of these task terms; √2 turns ½‖r‖² into ‖·‖²."""
+        if not self.options["task_curvature"]:
+            return []
+        common = {"time": "t_catch", "scale": float(np.sqrt(2.0)), "gradient": False}
+        return [
+            bandprec.FramePosition(BALL_FRAME, name=CURVATURE["position"], target="p_catch", **common),
+            bandprec.FrameVelocity(
+                BALL_FRAME, name=CURVATURE["velocity"], target="v_catch",
+                target_scale=float(self.options["velocity_factor"]), **common,
+            ),
+            bandprec.FrameAxis(BALL_FRAME, name=CURVATURE["rotation"], target="v_catch", target_scale=-1.0, **common),
+        ]
+
     def weights(self, step: int) -> dict[str, float]:
         w = {**PAPER_DYNAMICS_WEIGHTS, **{k: float(v) for k, v in self.options["weights"].items()}}
         w["velocity"] = w["balance"] = self.blend
+        w.update({twin: w[term] for term, twin in CURVATURE.items()})
         return w
 
     def test_weights(self) -> dict[str, float]:
         """The weights of the reported test loss: α_ṗ = α_b = 10 (Sec. 5.5)."""
         w = self.weights(0)
         w["velocity"] = w["balance"] = 10.0
+        w.update({twin: w[term] for term, twin in CURVATURE.items()})
         return w
 
     def param_groups(self, model: nn.Module) -> list[dict[str, Any]]:

@@ -10,6 +10,8 @@ the tool frame to p* at every knot from ``reach_time`` to the end (the robot hol
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -18,13 +20,33 @@ from torch import nn
 import bandprec
 from bandprec import Kinematics, Task, Trajectory
 
-__all__ = ["Reaching", "ReachingNet"]
+__all__ = ["ARMS", "Arm", "Reaching", "ReachingNet"]
 
 #: A start pose with the tool pointing down, in front of the robot.
 START = (0.0, -1.2, 1.6, -1.97, -1.57, 0.0)
 #: The target box in the robot's base frame (m): x, y, z ranges.
 BOX = ((0.6, 0.9), (-0.15, 0.45), (0.2, 0.5))
 DOWN = (0.0, 0.0, -1.0)
+
+
+@dataclass(frozen=True)
+class Arm:
+    """A robot the task can use: its constructor, tool frame, start pose and target box."""
+
+    robot: Callable[[], bandprec.Robot]
+    frame: str
+    start: tuple[float, ...]
+    box: tuple[tuple[float, float], ...]
+
+
+#: The UR10 (the default) and the 7-joint Franka Emika Panda (its "ready" pose, a box in front within reach).
+ARMS = {
+    "ur10": Arm(bandprec.robots.ur10, "tool0", START, BOX),
+    "panda": Arm(
+        bandprec.robots.panda, "panda_hand_tcp", (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785),
+        ((0.35, 0.6), (-0.25, 0.25), (0.2, 0.5)),
+    ),
+}
 
 
 class ReachingNet(nn.Module):
@@ -39,9 +61,11 @@ class ReachingNet(nn.Module):
         low: torch.Tensor,
         high: torch.Tensor,
         activation: type[nn.Module] = nn.SiLU,
+        reach_time: float = 0.0,
     ):
         super().__init__()
         self.knots, self.dof = knots, len(start)
+        self.reach_time = float(reach_time)  # s: the knot the target is reached at (data for the curvature term)
         self.q0 = nn.Parameter(start.clone())
         self.register_buffer("centre", (low + high) / 2)
         self.register_buffer("scale", (high - low) / 2)
@@ -56,7 +80,8 @@ class ReachingNet(nn.Module):
     def forward(self, inputs: torch.Tensor) -> Trajectory:
         x = torch.cat([(inputs[:, :3] - self.centre) / self.scale, inputs[:, 3:]], dim=1)
         q = self.q0 + self.net(x).view(-1, self.knots, self.dof)
-        return Trajectory(q=q, q_start=self.q0.expand(len(inputs), self.dof))
+        extras = {"target": inputs[:, :3], "t_reach": torch.full((len(inputs),), self.reach_time, dtype=q.dtype)}
+        return Trajectory(q=q, q_start=self.q0.expand(len(inputs), self.dof), extras=extras)
 
 
 class Reaching(Task):
@@ -73,28 +98,36 @@ class Reaching(Task):
         # α_τ, α_τ*, α_q̇*: the paper's 1, 1, 5 with stronger limit terms (α_p is 10× the paper's)
         "dynamics_weights": {"torque": 1.0, "torque_limit": 30.0, "velocity_limit": 50.0},
         "orientation_weight": 10.0,
-        "frame": "tool0",
+        "robot": "ur10",  # ur10 | panda (7 joints); the start pose and target box go with it (ARMS)
+        "frame": None,  # the tool frame; None: the robot's (tool0, panda_hand_tcp)
+        # the Gauss–Newton curvature of the position term in the layer's H (curvature only; with reach_time None)
+        "task_curvature": True,
         "test_grid": 5,  # test set: test_grid³ targets on a regular grid over the box
         # training targets come from the box widened by this fraction of its size on every side, so that
         # the test grid's faces and corners (98 of its 125 targets) lie inside the training distribution
         "sample_margin": 0.1,
     }
-    # Plain SGD on the preconditioned gradient; the damping stands in for the task loss's curvature,
-    # which H lacks (docs/benchmarks.md); a cosine decay to 0 settles the last millimetres.
-    default_train = {"steps": 5000, "lr": 3e-3, "lr_schedule": "cosine", "damping": 30.0, "batch_size": 16}
+    # Plain SGD on the preconditioned gradient, with the layer's default step control and the position
+    # term's curvature in H (its steps are Gauss–Newton steps, 5–10 times shorter than those of the old
+    # fixed damping λ = 30 at lr 3e-3); a cosine decay to 0 settles the last millimetres.
+    default_train = {"steps": 5000, "lr": 3e-2, "lr_schedule": "cosine", "batch_size": 16}
 
     def __init__(self, **options: object) -> None:
         super().__init__(**options)
-        self._robot = bandprec.robots.ur10()
+        if self.options["robot"] not in ARMS:
+            raise ValueError(f"robot must be one of {sorted(ARMS)}, got {self.options['robot']!r}")
+        self.arm = ARMS[self.options["robot"]]
+        self._robot = self.arm.robot()
         self.kinematics = Kinematics(self._robot)
-        self.frame = self.kinematics.frame_id(str(self.options["frame"]))
+        self.frame_name = str(self.options["frame"] or self.arm.frame)
+        self.frame = self.kinematics.frame_id(self.frame_name)
         self.knots = int(self.options["knots"])
         reach = self.options["reach_time"]
         self.reach_knot = self.knots if reach is None else round(float(reach) / self.dt)
         if not 1 <= self.reach_knot <= self.knots:
             raise ValueError(f"reach_time must lie within the trajectory (0, {self.knots * self.dt:g}] s")
-        self.low = torch.tensor([b[0] for b in BOX], dtype=torch.float64)
-        self.high = torch.tensor([b[1] for b in BOX], dtype=torch.float64)
+        self.low = torch.tensor([b[0] for b in self.arm.box], dtype=torch.float64)
+        self.high = torch.tensor([b[1] for b in self.arm.box], dtype=torch.float64)
         margin = float(self.options["sample_margin"])
         if not 0.0 <= margin <= 0.5:
             raise ValueError(f"sample_margin must be a fraction of the box size in [0, 0.5], got {margin!r}")
@@ -129,13 +162,13 @@ class Reaching(Task):
         return torch.cat([target, self._directions(torch.rand(batch, 2, generator=generator, dtype=torch.float64))], 1)
 
     def build_model(self) -> nn.Module:
-        start = torch.tensor(START, dtype=torch.float64)
+        start = torch.tensor(self.arm.start, dtype=torch.float64)
         activations = {"silu": nn.SiLU, "tanh": nn.Tanh, "leaky_relu": nn.LeakyReLU}
         if self.options["activation"] not in activations:
             raise ValueError(f"activation must be one of {sorted(activations)}, got {self.options['activation']!r}")
         return ReachingNet(
             self.knots, self.input_size, int(self.options["hidden"]), start, self.low, self.high,
-            activations[self.options["activation"]],
+            activations[self.options["activation"]], reach_time=self.reach_knot * self.dt,
         )
 
     def loss_terms(self, inputs: torch.Tensor, trajectory: Trajectory, q_out: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -146,16 +179,26 @@ class Reaching(Task):
             terms["orientation"] = (rotation[..., 2] - inputs[:, None, 3:]).square().sum(-1).mean(1)
         return terms
 
+    def task_residuals(self) -> list[bandprec.Residual]:
+        """The position term's curvature-only twin at the last knot (``task_curvature``, reach_time None)."""
+        if not self.options["task_curvature"] or self.reach_knot != self.knots:
+            return []
+        return [bandprec.FramePosition(
+            self.frame_name, name="position_curvature", time="t_reach", target="target", scale=math.sqrt(2.0),
+            gradient=False,
+        )]
+
     def weights(self, step: int) -> dict[str, float]:
         w = {k: float(v) for k, v in self.options["dynamics_weights"].items()}
         w["position"] = float(self.options["position_weight"])
+        w["position_curvature"] = w["position"]
         if self.options["orientation"]:
             w["orientation"] = float(self.options["orientation_weight"])
         return w
 
     def test_inputs(self) -> torch.Tensor:
         n = int(self.options["test_grid"])
-        axes = [torch.linspace(lo, hi, n, dtype=torch.float64) for lo, hi in BOX]
+        axes = [torch.linspace(lo, hi, n, dtype=torch.float64) for lo, hi in self.arm.box]
         targets = torch.cartesian_prod(*axes)
         if not self.options["orientation"]:
             return targets

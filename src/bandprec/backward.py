@@ -1,0 +1,344 @@
+"""The preconditioned backward of one batch (eqs. 13–15): linearize, assemble H, take the step.
+
+:class:`Backward` holds everything the backward needs besides the batch, and is picklable
+so that helper processes can run it (:mod:`bandprec.workers`). A :class:`Job` is one batch's
+backward inputs; :meth:`Backward.run` returns its :class:`Result`.
+
+For sample b the step is s_b = (H_b + λ_b I)⁻¹ g_b, g_b = Σ_k w_k,b ∇L_k,b + g_task,b (eq. 15,
+with its typo corrected: the whole gradient is preconditioned) and H_b = Σ_k w_k,b J_kᵀJ_k
+(eq. 14). λ_b is the fixed damping, or, with a :class:`~bandprec.TrustRegion`, the smallest
+damping that keeps ‖s_b‖ inside the sample's radius (:mod:`bandprec.trust_region`), after a
+check of the step against the dynamic loss at q − s (:meth:`Backward.sane_steps`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+
+from . import band, stencil
+from .residuals import Residual, ResidualContext, RowScaled
+from .robot import Robot
+from .trust_region import Steps, TrustRegion, trust_region_steps
+
+__all__ = ["Backward", "Job", "Result", "StartGradient", "gives_gradient", "weighted_loss"]
+
+#: What the start knots q_{-1}, q_0 receive from the block: nothing (as the original
+#: op), or the exact, unpreconditioned gradient of the weighted dynamic loss.
+StartGradient = Literal["none", "exact"]
+
+#: How often a step that leaves its model is solved again (:meth:`Backward.sane_steps`).
+RETRIES = 6
+
+
+class Job(NamedTuple):
+    """One batch's backward inputs (arrays ``[B, ...]``; ``radius``, ``low_rank`` with the trust region)."""
+
+    q: np.ndarray  #: [B, T, D]
+    q_start: np.ndarray  #: [B, 2, D]
+    weights: np.ndarray  #: [B, K]: the upstream gradients of the K losses
+    task: np.ndarray  #: [B, T, D]: the gradient reaching q_out
+    want_start: bool
+    data: Mapping[str, np.ndarray]  #: per-sample task data for the residual terms (``ResidualContext.data``)
+    radius: np.ndarray | None = None  #: [B]: the trust radius of each step
+    low_rank: list[np.ndarray | None] | None = None  #: U_b ``[N, r]`` per sample: curvature added to H_b
+    taken: np.ndarray | None = None  #: [B] bool: the optimizer is known to take the steps as they are
+
+    def share(self, samples: slice) -> Job:
+        """The job of a contiguous share of the batch."""
+        def cut(x: Any) -> Any:
+            return None if x is None else x[samples]
+
+        return Job(
+            self.q[samples], self.q_start[samples], self.weights[samples], self.task[samples], self.want_start,
+            {k: v[samples] for k, v in self.data.items()}, cut(self.radius), cut(self.low_rank), cut(self.taken),
+        )
+
+
+class Result(NamedTuple):
+    """One backward's results: the gradients, and with the trust region the steps, g_bᵀs_b and radii."""
+
+    grad: np.ndarray  #: [B, T, D]: the preconditioned gradient of q
+    grad_start: np.ndarray | None  #: [B, 2, D] with the exact start gradient
+    steps: Steps | None = None
+    gradient_dot_step: np.ndarray | None = None  #: [B]
+    radius: np.ndarray | None = None  #: [B]: the radius each step was finally solved with
+
+    @staticmethod
+    def concatenate(parts: Sequence[Result]) -> Result:
+        """The result of a batch from the results of its shares, in order."""
+
+        def cat(values: list[Any]) -> Any:
+            if values[0] is None:
+                return None
+            if isinstance(values[0], Steps):
+                return Steps(*(np.concatenate([getattr(v, f.name) for v in values]) for f in dataclasses.fields(Steps)))
+            return np.concatenate(values)
+
+        return Result(*(cat([getattr(p, f) for p in parts]) for f in Result._fields))
+
+
+def weighted_loss(residuals: list[np.ndarray], weights: np.ndarray) -> np.ndarray:
+    """Σ_k w_k,b ½ Σ_t ‖r_k,t‖² per sample ``[B]``: the weighted dynamic loss (eq. 11), with the
+    loss that each curvature-only term stands for."""
+    return sum(weights[:, k] * 0.5 * np.einsum("btm,btm->b", r, r) for k, r in enumerate(residuals))
+
+
+def gives_gradient(term: Residual) -> bool:
+    """Whether a term's gradient enters the step (false for curvature-only terms, ``term.gradient = False``)."""
+    return bool(getattr(term, "gradient", True))
+
+
+class Backward:
+    """Everything the backward needs besides the batch (module docstring)."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        dt: float,
+        terms: Sequence[Residual],
+        damping: float,
+        start_gradient: StartGradient,
+        precondition: bool,
+        threads: int | None,
+        trust_region: TrustRegion | None,
+    ) -> None:
+        if not terms:
+            raise ValueError("a DynamicsLayer needs at least one residual term")
+        for t in terms:
+            if not isinstance(t, Residual):
+                raise ValueError(f"{t!r} does not implement bandprec.Residual (name, offsets, residual, jacobian)")
+            stencil.check_offsets(t.offsets)
+        names = [t.name for t in terms]
+        if len(set(names)) != len(names):
+            raise ValueError(f"residual term names must be unique, got {names}")
+        self.robot, self.dt, self.terms, self.names = robot, dt, list(terms), names
+        self.damping, self.start_gradient, self.precondition, self.threads = damping, start_gradient, precondition, threads
+        self.trust_region = trust_region
+
+    def context(self, q: np.ndarray, q_start: np.ndarray, data: Mapping[str, np.ndarray] | None = None) -> ResidualContext:
+        return ResidualContext(self.robot, self.dt, q, q_start, threads=self.threads, data=data)
+
+    def residuals(self, ctx: ResidualContext) -> list[np.ndarray]:
+        """Every term's residual ``[B, T+1, m]``, checked."""
+        out = []
+        for t in self.terms:
+            r = np.asarray(t.residual(ctx), dtype=np.float64)
+            if r.ndim != 3 or r.shape[:2] != (ctx.batch, ctx.knots):
+                raise ValueError(f"residual {t.name!r} returned shape {r.shape}, expected [B, T+1, m]")
+            out.append(r)
+        return out
+
+    def losses(self, residuals: list[np.ndarray]) -> list[np.ndarray]:
+        """The loss outputs ½ Σ_t ‖r_t‖² ``[B]``; 0 for curvature-only terms (they only carry a weight)."""
+        return [
+            0.5 * np.einsum("btm,btm->b", r, r) if gives_gradient(t) else np.zeros(r.shape[0])
+            for t, r in zip(self.terms, residuals)
+        ]
+
+    @staticmethod
+    def jacobian(term: Residual, ctx: ResidualContext) -> RowScaled:
+        """A term's Jacobian as a :class:`RowScaled` (a plain array has unit row scales)."""
+        jac = term.jacobian(ctx)
+        if isinstance(jac, RowScaled):
+            return jac
+        jac = np.asarray(jac, dtype=np.float64)
+        return RowScaled(np.ones(jac.shape[:3]), jac)
+
+    def linearize(
+        self,
+        ctx: ResidualContext,
+        residuals: list[np.ndarray],
+        weights: np.ndarray,
+        extra: list[np.ndarray | None] | None = None,
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[int, ...]]]:
+        """The weighted linearization, one entry per distinct Jacobian base.
+
+        Each entry is (base ``[B, T+1, m, S, D]``, Gauss–Newton weights Σ w·scale² ``[B, T+1, m]``,
+        gradient coefficients Σ w·scale·r of the terms that give a gradient, the same over
+        all terms, offsets); ``weights`` is ``[B, K]``. ``extra[k]`` (``[B, T+1, m]`` or None)
+        raises term k's squared row scales in the Gauss–Newton weights to at least its values.
+        """
+        groups: dict[int, list] = {}
+        for k, (term, r) in enumerate(zip(self.terms, residuals)):
+            jac = self.jacobian(term, ctx)
+            expected = r.shape + (len(term.offsets), ctx.robot.dof)
+            try:
+                shape_ok = np.broadcast_shapes(jac.base.shape, expected) == expected
+                shape_ok &= np.broadcast_shapes(jac.scale.shape, r.shape) == r.shape
+            except ValueError:
+                shape_ok = False
+            if not shape_ok:
+                raise ValueError(
+                    f"residual {term.name!r} returned a Jacobian of shape {jac.base.shape}, expected {expected}"
+                )
+            w = weights[:, k, None, None]
+            entry = groups.setdefault(id(jac.base), [jac.base, 0.0, 0.0, 0.0, tuple(term.offsets), expected])
+            if entry[4] != tuple(term.offsets):
+                raise ValueError(f"residual {term.name!r} shares a Jacobian base with a term of other offsets")
+            curvature = jac.scale**2 if extra is None or extra[k] is None else np.maximum(jac.scale**2, extra[k])
+            entry[1] = entry[1] + w * curvature
+            coeff = w * jac.scale * r
+            entry[3] = entry[3] + coeff
+            if gives_gradient(term):
+                entry[2] = entry[2] + coeff
+        return [
+            (np.broadcast_to(base, shape), *(np.broadcast_to(x, shape[:3]) for x in (gn, c, c_all)), offs)
+            for base, gn, c, c_all, offs, shape in groups.values()
+        ]
+
+    def assemble(
+        self,
+        ctx: ResidualContext,
+        residuals: list[np.ndarray],
+        weights: np.ndarray,
+        want_start: bool = False,
+        extra: list[np.ndarray | None] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """The gradient of the weighted dynamic loss ``[B, T, D]`` (from the terms that give one), the
+        same over all terms (for the step check), the Gauss–Newton band H (eq. 14) and, with the
+        exact start gradient, the gradient for q_start ``[B, 2, D]``."""
+        n, d = ctx.q.shape[1], ctx.robot.dof
+        with_start = want_start and self.start_gradient == "exact"
+        h_stencils, g_stencils, all_stencils = [], [], []
+        grad_start = np.zeros(ctx.q_start.shape) if with_start else None
+        for base, gn_weight, coeff, coeff_all, offsets in self.linearize(ctx, residuals, weights, extra):
+            if not gn_weight.any():  # e.g. a limit term with no active limit: adds nothing to H or g
+                continue
+            free, start_jac = stencil.fold_boundary(base, offsets, start=with_start)
+            first = offsets[0] - 1  # slot s of row t is free knot t + offsets[0] + s = unknown t + offsets[0] + s - 1
+            h_stencils.append((free, gn_weight, first))
+            g_stencils.append((free, coeff, first))
+            all_stencils.append((free, coeff_all, first))
+            if grad_start is not None:
+                grad_start += np.einsum("btmsd,btm->bsd", start_jac, coeff)
+        zero = np.zeros(ctx.q.shape)
+        dyn = band.gradient(g_stencils, n) if g_stencils else zero
+        dyn_all = band.gradient(all_stencils, n) if all_stencils else zero
+        ab = band.gauss_newton(h_stencils, n) if h_stencils else np.zeros((ctx.batch, n * d, 1))
+        return dyn, dyn_all, ab, grad_start
+
+    def run(self, job: Job, ctx: ResidualContext | None = None, residuals: list[np.ndarray] | None = None) -> Result:
+        """The backward of ``job`` (``ctx`` and ``residuals`` of its q, if computed already)."""
+        if ctx is None:
+            ctx = self.context(job.q, job.q_start, job.data)
+        if residuals is None:
+            residuals = self.residuals(ctx)
+        dyn, dyn_all, ab, grad_start = self.assemble(ctx, residuals, job.weights, job.want_start)
+        grad = dyn + job.task
+        if not self.precondition:
+            return Result(grad, grad_start)
+        bsz, n, d = grad.shape
+        flat = grad.reshape(bsz, n * d)
+        if self.trust_region is None:
+            try:
+                return Result(band.solve(ab, flat, damping=self.damping).reshape(grad.shape), grad_start)
+            except band.NotPositiveDefiniteError as exc:
+                raise band.NotPositiveDefiniteError(
+                    exc.sample, exc.minor, exc.size, self.why_singular(ctx, job.weights, exc.sample)
+                ) from None
+        radius = job.radius if job.radius is not None else np.full(bsz, self.trust_region.radius * np.sqrt(n))
+        steps, radius = self.sane_steps(ctx, residuals, job, ab, dyn_all.reshape(bsz, n * d), flat, radius)
+        return Result(
+            steps.steps.reshape(grad.shape), grad_start, steps, np.einsum("bn,bn->b", flat, steps.steps), radius
+        )
+
+    def why_singular(self, ctx: ResidualContext, weights: np.ndarray, sample: int) -> str:
+        """What made sample ``sample``'s H singular under a fixed damping, for the error message."""
+        if not np.any(weights[sample] > 0):
+            return (f"every loss weight of this sample is zero and the damping is {self.damping:g}; give a dynamics term "
+                    "a positive weight, the layer a positive damping, or use the trust region (the default)")
+        ratio = float(np.max(np.abs(ctx.velocity()[sample]) / ctx.robot.max_velocity))
+        if ratio > 10.0:
+            return (f"its trajectory moves at up to {ratio:.3g} times the velocity limit q̇*, far outside the robot's "
+                    "range of motion, where H is singular in float64; the previous step was too large: use the trust "
+                    "region (the default) or lower the learning rate")
+        return ("H is singular in float64 although the weights are positive (a term without curvature in some "
+                "direction); give the layer a positive damping or use the trust region (the default)")
+
+    def __call__(self, job: Job) -> Result:
+        """:meth:`run` from scratch (what a helper process calls)."""
+        return self.run(job)
+
+    def sane_steps(
+        self,
+        ctx: ResidualContext,
+        residuals: list[np.ndarray],
+        job: Job,
+        ab: np.ndarray,
+        dyn: np.ndarray,
+        flat: np.ndarray,
+        radius: np.ndarray,
+    ) -> tuple[Steps, np.ndarray]:
+        """Trust-region steps, each checked against the dynamic loss at q − s.
+
+        H is the Gauss–Newton matrix at q: a limit term inactive there (eqs. 9, 10) adds no
+        curvature, so a step can cross deep into a limit unseen. Each step is evaluated; where
+        the weighted dynamic loss at q − s exceeds its model −g_dynᵀs + ½ sᵀHs by more than
+        half the step's predicted decrease, the rows that the step wakes (a row scale of a
+        :class:`RowScaled` Jacobian, zero at q and not at q − s) get the curvature that makes
+        their model cost equal their cost at q − s (½ c u² = ½ r(q − s)², u the row's linear
+        change, c at most the row's active weight; the gradient stays exact) and the step is
+        solved again (at most :data:`RETRIES` times). Where the optimizer is known to take the
+        sample's steps as they are (``job.taken``: a per-instance problem), a second failure
+        also lowers the radius to a quarter of the step; in training, where a network applies
+        only a fraction of each step, the curvature alone keeps the step off the limits.
+        """
+        tr = self.trust_region
+        assert tr is not None
+        weights = job.weights
+        low_rank = job.low_rank if job.low_rank is not None else [None] * len(flat)
+        taken = job.taken if job.taken is not None else np.zeros(len(flat), dtype=bool)
+        steps = trust_region_steps(ab, flat, radius, min_damping=self.damping, low_rank=low_rank, tolerance=tr.tolerance)
+        loss_now = weighted_loss(residuals, weights)
+        todo = np.arange(len(flat))
+        radius = np.array(radius, dtype=np.float64)
+        ab = ab.copy()
+        extra: list[np.ndarray | None] = [None] * len(residuals)
+        failures = np.zeros(len(flat), dtype=int)
+        for _ in range(RETRIES):
+            sub = ctx.subset(todo)
+            s = steps.steps[todo]
+            step = -s.reshape(sub.q.shape)
+            ahead = sub.shifted(step)
+            ahead_residuals = self.residuals(ahead)
+            actual = weighted_loss(ahead_residuals, weights[todo]) - loss_now[todo]
+            model = -np.einsum("bn,bn->b", dyn[todo], s) + 0.5 * np.einsum("bn,bn->b", s, band.matvec(ab[todo], s))
+            decrease = np.einsum("bn,bn->b", flat[todo], s) - 0.5 * steps.curvature[todo]
+            bad = actual - model > 0.5 * np.abs(decrease)
+            if not bad.any():
+                break
+            for k, term in enumerate(self.terms):
+                now, later = self.jacobian(term, sub), self.jacobian(term, ahead)
+                shape = residuals[k][todo].shape
+                scale_now, scale_later = np.broadcast_to(now.scale, shape), np.broadcast_to(later.scale, shape)
+                woken = (scale_now == 0.0) & (scale_later != 0.0) & bad[:, None, None]
+                if not woken.any():
+                    continue
+                window = stencil.windows(step, np.zeros_like(sub.q_start), tuple(term.offsets))
+                u = np.einsum("btmsd,btsd->btm", np.broadcast_to(now.base, shape + window.shape[2:]), window)
+                active = np.square(scale_later)  # the row's weight once active: the most it gets
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    matched = np.where(u != 0.0, np.square(ahead_residuals[k]) / np.square(u), active)
+                curvature = np.where(woken, np.minimum(matched, active), 0.0)
+                if extra[k] is None:
+                    extra[k] = np.zeros(residuals[k].shape)
+                extra[k][todo] = np.maximum(extra[k][todo], curvature)
+            todo = todo[bad]
+            failures[todo] += 1
+            sub = ctx.subset(todo)
+            _, _, ab[todo], _ = self.assemble(
+                sub, [r[todo] for r in residuals], weights[todo], False, [None if e is None else e[todo] for e in extra]
+            )
+            again = todo[(failures[todo] > 1) & taken[todo]]
+            radius[again] = 0.25 * np.linalg.norm(steps.steps[again], axis=1)
+            redo = trust_region_steps(
+                ab[todo], flat[todo], radius[todo], min_damping=self.damping, low_rank=[low_rank[i] for i in todo],
+                tolerance=tr.tolerance,
+            )
+            for field in dataclasses.fields(Steps):
+                getattr(steps, field.name)[todo] = getattr(redo, field.name)
+        return steps, radius
