@@ -116,6 +116,32 @@ def test_resume_refuses_a_changed_config(tmp_path):
         tr.train(_config(steps=4, lr=1e-3), tmp_path / "run", resume=True, progress=False)
 
 
+def test_a_kill_while_a_resume_trims_the_log_loses_no_history(tmp_path, monkeypatch):
+    """Resuming drops the rows after the checkpoint; a kill in the middle of that (here: before the rename)
+    leaves the whole old log, and the next resume completes it: every step logged exactly once."""
+    run = tmp_path / "run"
+    tr.train(_config(steps=5, checkpoint_every=2), run, progress=False)
+    ref4 = tr.train(_config(steps=4, checkpoint_every=2), tmp_path / "ref4", progress=False)
+    tr.save_atomic(tr.load_checkpoint(tmp_path / "ref4" / "checkpoint.pt"), run / "checkpoint.pt")  # killed after 5
+    (run / "model.pt").unlink()
+    before = (run / "log.csv").read_text()
+    real_replace = os.replace
+
+    def killed(src, dst):
+        if str(dst).endswith("log.csv"):
+            raise KeyboardInterrupt  # the process dies between writing the trimmed log and renaming it
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        tr.train(_config(steps=6, checkpoint_every=2), run, resume=True, progress=False)
+    monkeypatch.setattr(os, "replace", real_replace)
+    assert (run / "log.csv").read_text() == before  # nothing lost
+    tr.train(_config(steps=6, checkpoint_every=2), run, resume=True, progress=False)
+    assert [int(r["step"]) for r in _log(run)] == [1, 2, 3, 4, 5, 6]
+    assert ref4.step == 4
+
+
 def test_extending_a_cosine_run_is_refused_rather_than_jumping(tmp_path):
     """--resume --steps N on a cosine run would restart its decay on another curve (8e-8 → 4e-4 seen): refused."""
     tr.train(_config(steps=4, lr_schedule="cosine"), tmp_path / "run", progress=False)

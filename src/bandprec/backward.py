@@ -32,6 +32,8 @@ StartGradient = Literal["none", "exact"]
 
 #: How often a step that leaves its model is solved again (:meth:`Backward.sane_steps`).
 RETRIES = 6
+#: The smallest failure of the model the check acts on, relative to the weighted dynamic loss.
+MISMATCH = 0.01
 
 
 class Job(NamedTuple):
@@ -138,6 +140,12 @@ class Backward:
             0.5 * np.einsum("btm,btm->b", r, r) if gives_gradient(t) else np.zeros(r.shape[0])
             for t, r in zip(self.terms, residuals)
         ]
+
+    def own_loss(self, residuals: list[np.ndarray], weights: np.ndarray) -> np.ndarray:
+        """The weighted loss of the terms that give a gradient ``[B]`` (curvature-only terms' losses are the
+        task loss's, counted there)."""
+        own = [k for k, t in enumerate(self.terms) if gives_gradient(t)]
+        return weighted_loss([residuals[k] for k in own], weights[:, own])
 
     @staticmethod
     def jacobian(term: Residual, ctx: ResidualContext) -> RowScaled:
@@ -276,16 +284,19 @@ class Backward:
         """Trust-region steps, each checked against the dynamic loss at q − s.
 
         H is the Gauss–Newton matrix at q: a limit term inactive there (eqs. 9, 10) adds no
-        curvature, so a step can cross deep into a limit unseen. Each step is evaluated; where
+        curvature, so a step can cross deep into a limit unseen. Each step is evaluated. Where
         the weighted dynamic loss at q − s exceeds its model −g_dynᵀs + ½ sᵀHs by more than
-        half the step's predicted decrease, the rows that the step wakes (a row scale of a
-        :class:`RowScaled` Jacobian, zero at q and not at q − s) get the curvature that makes
-        their model cost equal their cost at q − s (½ c u² = ½ r(q − s)², u the row's linear
-        change, c at most the row's active weight; the gradient stays exact) and the step is
-        solved again (at most :data:`RETRIES` times). Where the optimizer is known to take the
-        sample's steps as they are (``job.taken``: a per-instance problem), a second failure
-        also lowers the radius to a quarter of the step; in training, where a network applies
-        only a fraction of each step, the curvature alone keeps the step off the limits.
+        half the step's predicted decrease and more than :data:`MISMATCH` of the loss, the
+        step is solved again (at most :data:`RETRIES` times):
+
+        * in training, where a network applies only a fraction of each step, the rows that the
+          step wakes (a row scale of a :class:`RowScaled` Jacobian, zero at q and not at q − s)
+          get the curvature that makes their model cost equal their cost at q − s
+          (½ c u² = ½ r(q − s)², u the row's linear change, c at most the row's active weight;
+          the gradient stays exact);
+        * where the optimizer is known to take the sample's steps as they are (``job.taken``:
+          a per-instance problem), the radius falls to a quarter of the step instead, the
+          classical trust-region answer.
         """
         tr = self.trust_region
         assert tr is not None
@@ -298,7 +309,6 @@ class Backward:
         radius = np.array(radius, dtype=np.float64)
         ab = ab.copy()
         extra: list[np.ndarray | None] = [None] * len(residuals)
-        failures = np.zeros(len(flat), dtype=int)
         for _ in range(RETRIES):
             sub = ctx.subset(todo)
             s = steps.steps[todo]
@@ -308,14 +318,18 @@ class Backward:
             actual = weighted_loss(ahead_residuals, weights[todo]) - loss_now[todo]
             model = -np.einsum("bn,bn->b", dyn[todo], s) + 0.5 * np.einsum("bn,bn->b", s, band.matvec(ab[todo], s))
             decrease = np.einsum("bn,bn->b", flat[todo], s) - 0.5 * steps.curvature[todo]
-            bad = actual - model > 0.5 * np.abs(decrease)
+            unmodelled = actual - model
+            # the model failed: by half the step's decrease, and by a percent of the dynamic loss (the rounding
+            # of a nearly converged step, or the kink of a limit it grazes, is not a failure)
+            bad = (unmodelled > 0.5 * np.abs(decrease)) & (unmodelled > MISMATCH * np.abs(loss_now[todo]))
             if not bad.any():
                 break
             for k, term in enumerate(self.terms):
                 now, later = self.jacobian(term, sub), self.jacobian(term, ahead)
                 shape = residuals[k][todo].shape
                 scale_now, scale_later = np.broadcast_to(now.scale, shape), np.broadcast_to(later.scale, shape)
-                woken = (scale_now == 0.0) & (scale_later != 0.0) & bad[:, None, None]
+                learn = bad & ~taken[todo]  # where the steps are taken as they are, the radius shrinks instead
+                woken = (scale_now == 0.0) & (scale_later != 0.0) & learn[:, None, None]
                 if not woken.any():
                     continue
                 window = stencil.windows(step, np.zeros_like(sub.q_start), tuple(term.offsets))
@@ -328,13 +342,12 @@ class Backward:
                     extra[k] = np.zeros(residuals[k].shape)
                 extra[k][todo] = np.maximum(extra[k][todo], curvature)
             todo = todo[bad]
-            failures[todo] += 1
             sub = ctx.subset(todo)
             _, _, ab[todo], _ = self.assemble(
                 sub, [r[todo] for r in residuals], weights[todo], False, [None if e is None else e[todo] for e in extra]
             )
-            again = todo[(failures[todo] > 1) & taken[todo]]
-            radius[again] = 0.25 * np.linalg.norm(steps.steps[again], axis=1)
+            shrink = todo[taken[todo]]
+            radius[shrink] = 0.25 * np.linalg.norm(steps.steps[shrink], axis=1)
             redo = trust_region_steps(
                 ab[todo], flat[todo], radius[todo], min_damping=self.damping, low_rank=[low_rank[i] for i in todo],
                 tolerance=tr.tolerance,

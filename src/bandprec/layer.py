@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from . import band
-from .backward import Backward, Job, Result, StartGradient, gives_gradient, weighted_loss
+from .backward import Backward, Job, Result, StartGradient, gives_gradient
 from .residuals import Residual, ResidualContext, default_residuals
 from .robot import Robot
 from .secant import StepMemory
@@ -226,7 +226,7 @@ class DynamicsLayer(nn.Module):
         bsz = rctx.batch
         initial = self._spec.trust_region.radius * np.sqrt(rctx.q.shape[1])
         radius, low_rank, taken = self._memory.plan(
-            rctx.q.reshape(bsz, -1), job.task.reshape(bsz, -1), weighted_loss(residuals, job.weights), job.weights,
+            rctx.q.reshape(bsz, -1), job.task.reshape(bsz, -1), self._spec.own_loss(residuals, job.weights), job.weights,
             initial,
         )
         result = self._backward(rctx, residuals, job._replace(radius=radius, low_rank=low_rank, taken=taken))

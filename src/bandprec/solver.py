@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .backward import Backward, gives_gradient, weighted_loss
+from .backward import Backward, gives_gradient
 from .residuals import Residual, default_residuals
 from .robot import Robot
 from .secant import low_rank_curvature
@@ -96,12 +96,11 @@ def solve(
     arrays = {k: np.asarray(v.detach().numpy() if isinstance(v, torch.Tensor) else v, dtype=np.float64)
               for k, v in (data or {}).items()}
     spec = Backward(robot, float(dt), terms, 0.0, "none", True, None, None)
-    counts = np.array([gives_gradient(t) for t in terms], dtype=float)
 
     def evaluate(x: np.ndarray, need_gradient: bool) -> tuple[np.ndarray, np.ndarray | None, list[np.ndarray]]:
         ctx = spec.context(x, q_start, arrays)
         res = spec.residuals(ctx)
-        value = weighted_loss(res, w * counts)
+        value = spec.own_loss(res, w)
         grad = None
         if task_loss is not None:
             xt = torch.tensor(x, requires_grad=need_gradient)

@@ -105,9 +105,15 @@ class TrainConfig:
             (isinstance(self.task_options, dict), "task_options must be a mapping"),
             (isinstance(self.optimizer_options, dict), "optimizer_options must be a mapping"),
             (_is_int(self.steps) and self.steps >= 0, f"steps must be a non-negative integer, got {self.steps!r}"),
-            (_is_int(self.batch_size) and self.batch_size >= 1, f"batch_size must be a positive integer, got {self.batch_size!r}"),
+            (
+                _is_int(self.batch_size) and self.batch_size >= 1,
+                f"batch_size must be a positive integer, got {self.batch_size!r}",
+            ),
             (_is_num(self.lr) and self.lr > 0, f"lr must be positive, got {self.lr!r}"),
-            (self.lr_schedule in ("step", "cosine", "constant"), f"lr_schedule must be step, cosine or constant, got {self.lr_schedule!r}"),
+            (
+                self.lr_schedule in ("step", "cosine", "constant"),
+                f"lr_schedule must be step, cosine or constant, got {self.lr_schedule!r}",
+            ),
             (_is_num(self.lr_decay) and 0 < self.lr_decay <= 1, f"lr_decay must lie in (0, 1], got {self.lr_decay!r}"),
             (_is_int(self.lr_decay_every) and self.lr_decay_every >= 1, "lr_decay_every must be a positive integer"),
             (_is_int(self.checkpoint_every) and self.checkpoint_every >= 1, "checkpoint_every must be a positive integer"),
@@ -308,22 +314,36 @@ def _write_config(run_dir: Path, config: TrainConfig) -> None:
 
 
 class _Log:
-    """The per-step CSV log (and TensorBoard, when installed)."""
+    """The per-step CSV log (and TensorBoard, when installed), only ever appended to.
+
+    On a resume the rows after the checkpoint are dropped by writing the rows kept to a
+    temporary file and renaming it over the log, so that a kill at any moment leaves either
+    the old log or the new one, never a truncated one.
+    """
 
     def __init__(self, path: Path, keep_until: int | None, tensorboard: bool) -> None:
         self.path = path
         self.columns: list[str] | None = None
-        rows: list[dict[str, str]] = []
-        if keep_until is not None and path.exists():  # resume: drop steps after the checkpoint
+        if keep_until is None or not path.exists():
+            path.write_text("")  # a new run: an empty log
+        else:  # resume: drop steps after the checkpoint, atomically
             with open(path, newline="") as fh:
                 reader = csv.DictReader(fh)
                 self.columns = reader.fieldnames and list(reader.fieldnames)
                 rows = [r for r in reader if int(r["step"]) <= keep_until]
-        self.fh = open(path, "w", newline="")
+            tmp = path.with_name(f".{path.name}.tmp")
+            with open(tmp, "w", newline="") as fh:
+                if self.columns:
+                    writer = csv.DictWriter(fh, fieldnames=self.columns)
+                    writer.writeheader()
+                    writer.writerows(rows)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        self.fh = open(path, "a", newline="")  # noqa: SIM115 - open for the run, closed by close()
         self.writer: csv.DictWriter | None = None
         if self.columns:
             self._start_writer(self.columns)
-            self.writer.writerows(rows)  # type: ignore[union-attr]
         self.tb = None
         if tensorboard:
             try:
