@@ -41,8 +41,10 @@ def main() -> None:
     n = len(throws)
     rows = []
     for method, name in NAMES.items():
-        one = median_ms(lambda i: refine(task, model, throws[i % n : i % n + 1], method), args.repeats)
-        plan = median_ms(lambda i: catcher.plan(p0[i % n : i % n + 1], v0[i % n : i % n + 1], refine=method), args.repeats)
+        one = median_ms(lambda i, m=method: refine(task, model, throws[i % n : i % n + 1], m), args.repeats)
+        plan = median_ms(
+            lambda i, m=method: catcher.plan(p0[i % n : i % n + 1], v0[i % n : i % n + 1], refine=m), args.repeats
+        )
         batches = []
         for size in (256, 1000):
             t0 = time.perf_counter()

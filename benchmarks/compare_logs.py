@@ -18,7 +18,7 @@ def main() -> None:
     parser.add_argument("run_a")
     parser.add_argument("run_b")
     args = parser.parse_args()
-    a, b = (list(csv.DictReader(open(Path(r) / "log.csv"))) for r in (args.run_a, args.run_b))
+    a, b = (list(csv.DictReader((Path(r) / "log.csv").read_text().splitlines())) for r in (args.run_a, args.run_b))
     keys = [k for k in a[0] if k in b[0] and k != "time" and not k.startswith(("w_", "x_"))]
     rows = list(zip(a, b))
     same = sum(all(ra[k] == rb[k] for k in keys) for ra, rb in rows)

@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-import bandprec
 from bandprec_catching import evaluation
 from bandprec_catching.planner import Catcher
+
+import bandprec
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402

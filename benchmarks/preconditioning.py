@@ -103,7 +103,7 @@ def main() -> None:
         if res["status"] != "ok":
             print(f"| {name} | {res['status']} | | | |")
             continue
-        tail = lambda key: sum(log[key][-50:]) / len(log[key][-50:])  # noqa: E731
+        tail = lambda key, log=log: sum(log[key][-50:]) / len(log[key][-50:])  # noqa: E731
         viol = int(m.get("torque_limit_exceeded", math.nan) + m.get("velocity_limit_exceeded", math.nan))
         print(f"| {name} | {tail('total'):.4g} | {tail('position'):.3g} | {m['position_error_mean_mm']:.1f} | {viol} |")
 

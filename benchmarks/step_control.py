@@ -19,13 +19,12 @@ import argparse
 import math
 import platform
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
+from _sections import write_section
 
 import bandprec
-from _sections import write_section
 
 STEPS = 150
 LEARNING_RATES = (1e-3, 1e-2, 0.1, 0.3, 1.0)

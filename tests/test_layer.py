@@ -16,11 +16,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import torch
+from _trajectories import ARMATURE, DT, NAMES, TAU_MAX, VEL_MAX, D, make_trajectory
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
-from _trajectories import ARMATURE, D, DT, NAMES, TAU_MAX, VEL_MAX, make_trajectory
 from bandprec.residuals import ResidualContext, TorqueEffort
 from bandprec.robots import ur10, ur10_urdf
 
@@ -408,7 +408,7 @@ def test_batch_mean_equals_batch_sum(data):
 
 
 def test_batch_mean_with_damping_carries_the_batch_size():
-    """With λ > 0 and a batch mean, H_b carries 1/B: the result is (H/B + λI)⁻¹ g/B (DESIGN.md §2)."""
+    """With λ > 0 and a batch mean, H_b carries 1/B: the result is (H/B + λI)⁻¹ g/B (docs/design.md)."""
     rng = np.random.default_rng(21)
     bsz, T = 3, 5
     traj = [make_trajectory(rng, T, True) for _ in range(bsz)]
@@ -777,7 +777,8 @@ def _limits(**kw):
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (_limits(max_torque=TAU_MAX[:5]), r"max_torque must have one entry per joint \(6: shoulder_pan_joint, .*wrist_3_joint\), got 5"),
+        (_limits(max_torque=TAU_MAX[:5]),
+         r"max_torque must have one entry per joint \(6: shoulder_pan_joint, .*wrist_3_joint\), got 5"),
         (_limits(max_velocity=np.r_[VEL_MAX, 1.0]), r"max_velocity must have one entry per joint \(6: .*\), got 7"),
         (_limits(armature=[1.0, 2.0]), r"armature must have one entry per joint"),
         (_limits(max_torque=np.r_[TAU_MAX[:5], 0.0]), r"max_torque must be finite and positive .*; got wrist_3_joint = 0$"),

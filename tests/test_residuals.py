@@ -13,11 +13,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import torch
+from _trajectories import ARMATURE, DT, NAMES, TAU_MAX, VEL_MAX, D, make_trajectory
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
-from _trajectories import ARMATURE, D, DT, NAMES, TAU_MAX, VEL_MAX, make_trajectory
 from bandprec.residuals import ResidualContext, RowScaled, TorqueEffort, TorqueLimit, VelocityLimit
 from bandprec.robots import ur10, ur10_urdf
 

@@ -1,6 +1,6 @@
 """Tests of the knot windows, the difference quotients (eqs. 5, 6) and the boundary folding (Sec. 3).
 
-The reference is a plain-Python knot lookup with the boundary rules of DESIGN.md §2:
+The reference is a plain-Python knot lookup with the boundary rules of docs/design.md:
 q_s = q_{-1} for s < −1, q_{-1} and q_0 from q_start, q_1..q_T free, q_s = q_T for s > T.
 """
 

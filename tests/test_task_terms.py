@@ -66,7 +66,8 @@ def test_jacobians_equal_central_differences(seed, name, knots):
                 for j in range(q.shape[2]):
                     e = np.zeros_like(q)
                     e[b, knot, j] = eps
-                    fd = (_residual(term, name, q + e, q_start, data) - _residual(term, name, q - e, q_start, data))[b] / (2 * eps)
+                    plus, minus = _residual(term, name, q + e, q_start, data), _residual(term, name, q - e, q_start, data)
+                    fd = (plus - minus)[b] / (2 * eps)
                     analytic = np.zeros_like(fd)
                     for row in range(knots + 1):
                         for s, off in enumerate(term.offsets):
@@ -142,33 +143,45 @@ def test_curvature_only_term_changes_h_but_not_the_gradient_or_the_loss():
     assert np.abs(pre - pre_twin).max() > 1e-6 * np.abs(pre).max()
 
 
-def test_solve_reaches_the_dense_newton_optimum():
-    """bandprec.solve on a small reach problem equals a dense Newton solve of the same loss (UR10)."""
-    r = robot("ur10")
-    knots, alpha = 12, 50.0
-    kin = bandprec.Kinematics(r)
+KNOTS, ALPHA = 12, 50.0
+
+
+@functools.cache
+def reach_problem():
+    """The UR10 at rest, its tool to a target at the last knot: (start q0, kinematics, target, residual terms)."""
+    kin = bandprec.Kinematics(robot("ur10"))
     q0 = torch.tensor([0.0, -1.2, 1.6, -1.97, -1.57, 0.0], dtype=torch.float64)
     target = kin.position(q0 + torch.tensor([0.3, 0.2, -0.2, 0.1, 0.2, 0.0], dtype=torch.float64), "tool0")
     terms = bandprec.default_residuals() + [
         bandprec.FramePosition("tool0", name="reach", time="t", target="p", scale=math.sqrt(2.0))
     ]
-    data = {"t": np.array([knots * DT]), "p": target[None].numpy()}
-    init = q0.expand(1, knots, 6).numpy().copy()
-    sol = bandprec.solve(r, init, q0[None].numpy(), dt=DT, residuals=terms, weights={"reach": alpha}, data=data,
-                         tolerance=1e-14, max_iterations=500)
+    return q0, kin, target, terms
+
+
+def _solve_residual_form(init: np.ndarray) -> bandprec.Solution:
+    q0, _, target, terms = reach_problem()
+    bsz = len(init)
+    data = {"t": np.full(bsz, KNOTS * DT), "p": np.repeat(target[None].numpy(), bsz, 0)}
+    return bandprec.solve(robot("ur10"), init, q0.expand(bsz, 6).numpy(), dt=DT, residuals=terms,
+                          weights={"reach": ALPHA}, data=data, tolerance=1e-14, max_iterations=500)
+
+
+def test_solve_reaches_the_dense_newton_optimum():
+    """bandprec.solve on a small reach problem is a stationary point and a minimum of the same loss in torch."""
+    q0, kin, target, _ = reach_problem()
+    sol = _solve_residual_form(q0.expand(1, KNOTS, 6).numpy().copy())
     assert sol.converged[0] and sol.loss[0] < sol.initial_loss[0]
 
-    def f(x: torch.Tensor) -> torch.Tensor:  # the same loss in torch, for a dense Newton reference
-        layer = bandprec.DynamicsLayer(r, dt=DT, precondition=False)
+    def f(x: torch.Tensor) -> torch.Tensor:  # the same loss in torch, differentiated by autograd
+        layer = bandprec.DynamicsLayer(robot("ur10"), dt=DT, precondition=False)
         q_out, losses = layer(x, q0.expand(1, 6))
         return (losses["torque"] + losses["torque_limit"] + 5 * losses["velocity_limit"]
-                + alpha * (kin.position(q_out[:, -1], "tool0") - target).square().sum(-1)).sum()
+                + ALPHA * (kin.position(q_out[:, -1], "tool0") - target).square().sum(-1)).sum()
 
     x = torch.tensor(sol.q)
     g = torch.autograd.functional.jacobian(f, x).reshape(-1)
     assert float(g.norm()) < 1e-5 * (1 + float(torch.tensor(sol.loss).abs().max()))  # stationary
-    # the solution the solver found is a minimum: f grows along random directions
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(0)  # and a minimum: f grows along random directions
     for _ in range(5):
         e = torch.tensor(rng.normal(size=x.shape)) * 1e-3
         assert float(f(x + e)) > sol.loss[0] and float(f(x - e)) > sol.loss[0]
@@ -176,23 +189,13 @@ def test_solve_reaches_the_dense_newton_optimum():
 
 def test_solve_with_a_torch_task_loss_learns_its_curvature():
     """The same problem with the target as a torch loss (secant curvature) reaches the same optimum."""
-    r = robot("ur10")
-    knots, alpha = 12, 50.0
-    kin = bandprec.Kinematics(r)
-    q0 = torch.tensor([0.0, -1.2, 1.6, -1.97, -1.57, 0.0], dtype=torch.float64)
-    target = kin.position(q0 + torch.tensor([0.3, 0.2, -0.2, 0.1, 0.2, 0.0], dtype=torch.float64), "tool0")
-    init = q0.expand(2, knots, 6).numpy().copy()
+    q0, kin, target, _ = reach_problem()
+    init = q0.expand(2, KNOTS, 6).numpy().copy()
     init[1] += 0.01  # a second, independent instance
-    start = q0.expand(2, 6).numpy()
-    residual_form = bandprec.solve(
-        r, init, start, dt=DT, residuals=bandprec.default_residuals()
-        + [bandprec.FramePosition("tool0", name="reach", time="t", target="p", scale=math.sqrt(2.0))],
-        weights={"reach": alpha}, data={"t": np.full(2, knots * DT), "p": np.repeat(target[None].numpy(), 2, 0)},
-        tolerance=1e-14, max_iterations=500,
-    )
+    residual_form = _solve_residual_form(init)
     torch_form = bandprec.solve(
-        r, init, start, dt=DT, tolerance=1e-14, max_iterations=500,
-        task_loss=lambda q: alpha * (kin.position(q[:, -1], "tool0") - target).square().sum(-1),
+        robot("ur10"), init, q0.expand(2, 6).numpy(), dt=DT, tolerance=1e-14, max_iterations=500,
+        task_loss=lambda q: ALPHA * (kin.position(q[:, -1], "tool0") - target).square().sum(-1),
     )
     np.testing.assert_allclose(torch_form.loss, residual_form.loss, rtol=1e-7)
     np.testing.assert_allclose(torch_form.q, residual_form.q, atol=1e-5)

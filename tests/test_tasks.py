@@ -72,7 +72,7 @@ def test_entry_point_discovery_and_broken_plugin(clean_registry, tmp_path, monke
                 from _toy import Toy
                 class FakeToy(Toy):
                     description = "a task found through its entry point"
-            """ % str(__import__("pathlib").Path(__file__).parent),
+            """ % str(__import__("pathlib").Path(__file__).parent),  # noqa: UP031
             "fake_broken_plugin": "raise ImportError('this plugin is broken on purpose')\n",
         },
     )

@@ -10,11 +10,11 @@ import functools
 import numpy as np
 import pytest
 import torch
+from _trajectories import DT, D, make_trajectory
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import bandprec
-from _trajectories import D, DT, make_trajectory
 from bandprec import band
 from bandprec.trust_region import trust_region_steps
 

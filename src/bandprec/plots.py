@@ -70,13 +70,15 @@ def plot_run(run_dir: str | os.PathLike[str], out: str | os.PathLike[str] | None
     steps = log["step"]
     window = max(1, len(steps) // 100)
     weights = {k[2:]: v for k, v in log.items() if k.startswith("w_")}
-    terms = [k for k in log if k not in ("step", "lr", "total", "time") and not k.startswith(("w_", "x_", "step_")) and log[k].any()]
+    skip = ("step", "lr", "total", "time")
+    terms = [k for k in log if k not in skip and not k.startswith(("w_", "x_", "step_")) and log[k].any()]
     fig, axes = plt.subplots(4, 1, figsize=(9, 12), sharex=True)
     axes[0].plot(steps, _smooth(log["total"], window), color="k", lw=1.5, label="total")
     for k in terms:
         if k in weights and (weights[k] * log[k]).any():
             axes[0].plot(steps, _smooth(weights[k] * log[k], window), lw=1.0, label=f"α·{k}")
-    axes[0].set(yscale="log", ylabel="weighted loss", title=f"training run {Path(run_dir).name} (running mean over {window} steps)")
+    title = f"training run {Path(run_dir).name} (running mean over {window} steps)"
+    axes[0].set(yscale="log", ylabel="weighted loss", title=title)
     for k in terms:
         axes[1].plot(steps, _smooth(log[k], window), lw=1.0, label=k)
     axes[1].set(yscale="log", ylabel="loss term (unweighted)")

@@ -64,7 +64,9 @@ class _FrameAtTime:
             raise ValueError(f"term {self.name!r} needs data[{key!r}]: pass it in the layer's data argument")
         value = np.asarray(ctx.data[key], dtype=np.float64)
         if value.shape != (ctx.batch, *shape):
-            raise ValueError(f"data[{key!r}] must have shape {[ctx.batch, *shape]} for term {self.name!r}, got {list(value.shape)}")
+            raise ValueError(
+                f"data[{key!r}] must have shape {[ctx.batch, *shape]} for term {self.name!r}, got {list(value.shape)}"
+            )
         return value
 
     def _kinematics(self, ctx: ResidualContext) -> dict[str, Any]:

@@ -9,6 +9,7 @@ last share. The results equal the single-process ones bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import subprocess
@@ -105,10 +106,8 @@ def _receive(proc: subprocess.Popen) -> tuple:
 
 def _shutdown(procs: list[subprocess.Popen]) -> None:
     for proc in procs:
-        try:
+        with contextlib.suppress(OSError):
             proc.stdin.close()  # a helper ends at the end of its input
-        except OSError:
-            pass
     for proc in procs:
         try:
             proc.wait(timeout=5)

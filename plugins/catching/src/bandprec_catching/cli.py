@@ -16,7 +16,9 @@ def add(subparsers: argparse._SubParsersAction) -> None:
         "catch", help="plan a catch for one throw", description="Plan a catch with a trained model and print a summary."
     )
     p.add_argument("--position", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"), help="ball position at t = 0 (m)")
-    p.add_argument("--velocity", type=float, nargs=3, required=True, metavar=("VX", "VY", "VZ"), help="ball velocity at t = 0 (m/s)")
+    p.add_argument(
+        "--velocity", type=float, nargs=3, required=True, metavar=("VX", "VY", "VZ"), help="ball velocity at t = 0 (m/s)"
+    )
     p.add_argument("--model", help="model file or run directory (default: the shipped model)")
     _refine_arguments(p)
     p.add_argument("--plot", metavar="DIR", help="simulate the catch and write catch.png, joints.png and catch.gif to DIR")

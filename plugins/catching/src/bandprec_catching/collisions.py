@@ -1,7 +1,8 @@
 """Collisions of the arm with itself and with its mount, on the URDF's collision meshes (Pinocchio + coal).
 
-Pairs of links on the same or on adjacent joints touch already at rest and are left out
-(DESIGN.md §2), as is the base link with the mount it stands on. The mount is a
+Pairs of links on the same or on adjacent joints touch already at rest (with all 27 pairs,
+5 are in contact at q = [0, −1.57, 1.57, 0, 1.57, 0]) and are left out, as is the base link
+with the mount it stands on. The mount is a
 0.25 × 0.25 m column from the floor (1 m below the base) up to the base. One
 ``computeCollisions`` call costs milliseconds, so a check of many trajectories
 subsamples the knots (``every``) and says so.

@@ -22,7 +22,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--throws", type=int, default=1000)
     parser.add_argument("--model", help="model file or run directory (default: the shipped model)")
-    parser.add_argument("--simulate", type=int, default=200, help="physics-check this many of the plans (our refinement) (0: none)")
+    parser.add_argument(
+        "--simulate", type=int, default=200, help="physics-check this many of the plans (our refinement) (0: none)"
+    )
     args = parser.parse_args(argv)
     catcher = Catcher.load(args.model)
     throws = sample_throws(args.throws, torch.Generator().manual_seed(7)).numpy()
@@ -50,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.simulate > 0:
         import os
 
-        from .simulation import ContactConfig, subset, simulate
+        from .simulation import ContactConfig, simulate, subset
 
         n = min(args.simulate, len(throws))
         contact = ContactConfig()

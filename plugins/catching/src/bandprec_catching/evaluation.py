@@ -135,7 +135,9 @@ def _timing(task: Catching, model: nn.Module, throws: torch.Tensor, repeats: int
     of 256 (per ball), for our refinement (``kinematic``) and the paper's (``network``, one pass)."""
     out, n = {}, len(throws)
     for method in ("kinematic", "network"):
-        out[f"{method}_inference_single_ms"] = median_ms(lambda i: refine(task, model, throws[i % n : i % n + 1], method), repeats)
+        out[f"{method}_inference_single_ms"] = median_ms(
+            lambda i, m=method: refine(task, model, throws[i % n : i % n + 1], m), repeats
+        )
         t0 = time.perf_counter()
         refine(task, model, throws, method)
         out[f"{method}_inference_batched_ms_per_ball"] = 1e3 * (time.perf_counter() - t0) / n

@@ -23,7 +23,7 @@ from bandprec import metrics
 from bandprec.plots import pyplot, save_figure
 
 from .ball import GRAVITY, flight
-from .scene import BAT_FRAME, BALL_FRAME, SceneConfig, robot, scene
+from .scene import BALL_FRAME, BAT_FRAME, SceneConfig, robot, scene
 from .simulation import joint_path
 
 if TYPE_CHECKING:

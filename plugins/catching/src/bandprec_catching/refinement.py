@@ -67,8 +67,8 @@ def network_passes(
 def network_refinement(task: Catching, model: nn.Module, throws: torch.Tensor, iterations: int = 1) -> Trajectory:
     """The paper's refinement (Sec. 5.5), ``iterations`` passes (:func:`network_passes`)."""
     traj = model(throws)
-    for traj in network_passes(task, model, throws, iterations, traj):
-        pass
+    for refined in network_passes(task, model, throws, iterations, traj):
+        traj = refined
     return traj
 
 

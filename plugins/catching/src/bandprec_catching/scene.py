@@ -1,6 +1,6 @@
 """The catching scene: a UR10 on a mount, a torus bat on its flange, the ball resting in it (Sec. 5.1).
 
-Choices the paper leaves open (DESIGN.md §3), all in :class:`SceneConfig`:
+Choices the paper leaves open (docs/design.md), all in :class:`SceneConfig`:
 
 * the UR10 base stands at ``base_position`` in the world (no rotation): (0.2, 0.3, -0.03) m
   puts the sampling box [0.8, 1.2] × [0, 0.6] × [-0.1, 0.2] m 0.6–1.0 m in front of the

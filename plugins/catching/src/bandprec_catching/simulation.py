@@ -6,7 +6,7 @@ pose is the forward kinematics of the planned joint trajectory, interpolated bet
 the 125 Hz knots as a velocity-commanded controller executes it (piecewise-linear q,
 eqs. 4–5), and its velocity over the step is the one that carries it to the next
 pose, so the contact sees the plan's bat velocity (a teleported mocap body would meet
-the ball at rest, DESIGN.md §3). The bat is heavy (10 kg against 57 g) and gravity
+the ball at rest, docs/design.md). The bat is heavy (10 kg against 57 g) and gravity
 compensated, with an isotropic inertia (no gyroscopic torque within a step), and its state
 is reset every step, so the ball cannot push it off the plan.
 
@@ -39,7 +39,7 @@ from scipy.spatial.transform import Rotation
 
 from .ball import flight
 from .planner import Plan
-from .scene import BAT_FRAME, BALL_FRAME, SceneConfig, scene
+from .scene import BALL_FRAME, BAT_FRAME, SceneConfig, scene
 
 __all__ = [
     "CAUGHT",
