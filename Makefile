@@ -20,7 +20,8 @@ $(STAMP): pyproject.toml $(PLUGINS)
 install: $(STAMP)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests $(wildcard plugins/*/tests)
+	$(BIN)/python -m ruff check .
+	$(BIN)/python -m pytest -q
 
 # The main job: plan catches for 1000 sample throws with the shipped catching model.
 demo: $(STAMP)
@@ -45,18 +46,23 @@ bench-crocoddyl: $(STAMP) $(CROC)/.installed
 	$(BIN)/python benchmarks/solve_speed.py
 	$(CROC)/bin/python benchmarks/crocoddyl_reach.py
 
-# docs/results.md from the trained runs (see docs/catching.md for how each run is trained); ≈ 90 min.
+# docs/results.md from the trained runs (docs/catching.md lists how each is trained); ≈ 90 min.
 # The timing (the last script) wants an idle machine.
-SHIPPED := runs/catching_velocity_margin
-results: $(STAMP)
+SHIPPED := runs/catching
+# the model shipped before the step control, from the repository's history
+PREVIOUS := runs/previous_shipped.pt
+$(PREVIOUS):
+	mkdir -p runs
+	git show 2c545ae:plugins/catching/src/bandprec_catching/model/catcher.pt > $@
+
+results: $(STAMP) $(PREVIOUS)
 	$(BIN)/python benchmarks/catching_results.py $(SHIPPED) --grid 10 10 5 10 5 2 \
-		--compare "a second default run=runs/catching_default_check" \
-		--compare "the previous default (velocity-limit term from 90 %)=runs/catching_margin" \
-		--compare "start learned 10× slower (start_lr_scale 0.1)=runs/catching_start_slow" \
-		--compare "exact start gradient (90 %)=runs/catching_start_exact" \
-		--compare "ablation: start configuration fixed (90 %)=runs/catching_fixed_start" \
-		--compare "ablation: t_catch = t_base (90 %, half lr; step 6100, before it diverged)=runs/catching_fixed_catch_time_lr" \
-		--compare "the paper's schedule with λ = 3 (stalled; 90 %)=runs/catching_paper_schedule"
+		--compare "the paper's recipe as written (Sec. 5.4), start learned=runs/catching_paper" \
+		--compare "the paper's recipe, start fixed=runs/catching_paper_fixed_start" \
+		--compare "our recipe, start learned (the paper's model)=runs/catching_learned_start" \
+		--compare "our recipe, start learned 10× slower (start_lr_scale 0.1)=runs/catching_start_slow" \
+		--compare "the previous shipped model (fixed damping λ = 3, no task curvature, 12 000 steps)=$(PREVIOUS)"
+	$(BIN)/python benchmarks/optimality_gap.py $(SHIPPED) --states 200 --out docs/results.md
 	$(BIN)/python benchmarks/catching_simulation.py --model "ours (shipped)=$(SHIPPED)" \
 		--throws 1000 --grid-states 500 --sweep-throws 100 --sweep-models 1 --workers 2
 	$(BIN)/python benchmarks/catching_timing.py

@@ -21,10 +21,11 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import sys  # noqa: E402
 
-from bandprec_catching import Catching  # noqa: E402
-from bandprec_catching import evaluation  # noqa: E402
+from bandprec_catching import (
+    Catching,  # noqa: E402
+    evaluation,  # noqa: E402
+)
 from bandprec_catching.planner import Catcher  # noqa: E402
-
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402
@@ -130,7 +131,7 @@ Regenerate with
 
     .venv/bin/python benchmarks/catching_results.py {args.run_dir} --grid {' '.join(map(str, args.grid))}{compare_cmd}
 
-Model: `{args.run_dir}` (training config: `{json.dumps({k: config[k] for k in ('steps', 'lr', 'damping', 'optimizer') if k in config})}`, task options `{json.dumps({k: options[k] for k in ('velocity_factor', 'sample_margin')})}`).
+Model: `{args.run_dir}` (training config: `{json.dumps({k: config[k] for k in ('steps', 'lr', 'lr_decay_every', 'trust_radius', 'damping', 'optimizer') if k in config})}`, task options `{json.dumps({k: options[k] for k in ('velocity_factor', 'sample_margin')})}`).
 Test set: a regular grid of {' × '.join(map(str, args.grid))} = {throws} target states over
 [0.8, 1.2] × [0, 0.6] × [−0.1, 0.2] m × [−3.7, −2.7] × [−0.5, 0.5] × [−4.1, −3.9] m/s, traced
 back 1 s (Sec. 5.4). Evaluation took {elapsed:.0f} s for this model ({', '.join(f'{x[4]:.0f}' for x in others)} s for each compared one, in brief) on {platform.machine()} ({os.cpu_count()} cores).

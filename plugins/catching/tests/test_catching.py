@@ -168,7 +168,7 @@ def test_networks_shapes_and_ablations():
 
 
 def test_blending_schedule_and_catch_time_learning_rate():
-    task = Catching(knots=8)
+    task = Catching(knots=8, learn_start=True)
     model = task.build_model()
     groups = task.param_groups(model)
     opt = torch.optim.SGD(groups, lr=1.0)
@@ -186,20 +186,21 @@ def test_blending_schedule_and_catch_time_learning_rate():
     task.after_step(10, {"position": 0.0}, opt)
     assert task.blend == 10.0  # capped at α_max
     assert task.test_weights()["velocity"] == task.test_weights()["balance"] == 10.0
-    slow = Catching(knots=8, start_lr_scale=0.1)
+    slow = Catching(knots=8, learn_start=True, start_lr_scale=0.1)
     assert {g["name"]: g.get("lr_scale") for g in slow.param_groups(slow.build_model())}["start"] == 0.1
-    fixed = Catching(knots=8, learn_start=False)  # no start group when the start is not learned
+    fixed = Catching(knots=8)  # the default keeps START: no start group
     assert [g["name"] for g in fixed.param_groups(fixed.build_model())] == ["trajectory", "catch_time"]
     with pytest.raises(ValueError, match="start_lr_scale"):
         Catching(knots=8, start_lr_scale=-1)
 
 
 def test_short_training_run_and_planner(tmp_path):
-    config = tr.resolve_config({"task": "catching", "steps": 3, "workers": 0, "task_options": {"knots": 20, "test_grid": [2, 2, 2, 2, 2, 1]}})
+    options = {"knots": 20, "test_grid": [2, 2, 2, 2, 2, 1], "learn_start": True}
+    config = tr.resolve_config({"task": "catching", "steps": 3, "workers": 0, "task_options": options})
     result = tr.train(config, tmp_path / "run", progress=False)
     import csv
 
-    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))  # the learned start is logged every step
+    rows = list(csv.DictReader((tmp_path / "run" / "log.csv").read_text().splitlines()))  # the start is logged every step
     assert len(rows) == 3 and float(rows[-1]["x_q0_1"]) == pytest.approx(float(result.model.q0.detach()[1]))
     from bandprec_catching.planner import export
 

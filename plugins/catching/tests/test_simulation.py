@@ -9,13 +9,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import torch
-from PIL import Image
-from scipy.spatial.transform import Rotation
-
 from bandprec_catching import SceneConfig, sample_throws, scene
 from bandprec_catching import simulation as sim_
 from bandprec_catching.cli import add, add_simulate  # noqa: F401  (entry points must import)
 from bandprec_catching.planner import Catcher
+from PIL import Image
+from scipy.spatial.transform import Rotation
 
 import bandprec.cli
 
@@ -50,7 +49,7 @@ def test_restitution_is_monotone_in_the_damping_and_its_floor_is_refused():
     rates = [sim_.measure_restitution(sim_.ContactConfig(restitution=e)) for e in (0.05, 0.1, 0.15, 0.2, 0.25)]
     np.testing.assert_allclose(rates, [0.05, 0.1, 0.15, 0.2, 0.25], atol=2e-3)
     with pytest.raises(ValueError, match="below"):
-        sim_.ContactConfig(restitution=0.01).solref
+        _ = sim_.ContactConfig(restitution=0.01).solref
 
 
 def test_gentle_drop_on_a_level_bat_at_rest_is_caught():

@@ -76,8 +76,11 @@ def test_test_set_and_metrics():
 
 
 def test_short_run_reduces_the_loss(tmp_path):
-    """60 steps of the default recipe on a small problem bring the tool much closer to the test targets."""
-    config = tr.resolve_config({"task": "reaching", "steps": 60, "workers": 0, "task_options": {"knots": 20, "hidden": 32}})
+    """60 steps on a small problem bring the tool much closer to the test targets (the default recipe, but for
+    a learning rate that suits this network of 32 hidden units: the default's is for 256)."""
+    config = tr.resolve_config(
+        {"task": "reaching", "steps": 60, "workers": 0, "lr": 0.03, "task_options": {"knots": 20, "hidden": 32}}
+    )
     tr.train(config, tmp_path / "run", progress=False)
     _config, task, model = tr.load_run(tmp_path / "run")
     before = task.evaluate(task.build_model(), task.test_inputs())["position_error_mean_mm"]  # resting at q_0
@@ -91,7 +94,8 @@ def test_short_run_reduces_the_loss(tmp_path):
 def test_panda_reaching_trains_with_the_defaults(tmp_path):
     """A 7-joint robot (the Panda, fingers locked) trains with the layer's defaults: no damping chosen."""
     config = tr.resolve_config(
-        {"task": "reaching", "steps": 60, "workers": 0, "task_options": {"robot": "panda", "knots": 20, "hidden": 32}}
+        {"task": "reaching", "steps": 60, "workers": 0, "lr": 0.03,
+         "task_options": {"robot": "panda", "knots": 20, "hidden": 32}}
     )
     assert config.damping == 0.0 and config.trust_radius is not None
     tr.train(config, tmp_path / "run", progress=False)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-
 from collections.abc import Mapping
 from typing import Any
 
@@ -52,9 +51,13 @@ class Catching(Task):
         "balance_fraction": 0.9,  # c_b of eq. 23
         "shoulder_lift_range": [-3.0, 0.3],  # rad, the footnote's self-collision limit
         # keep the forearm and wrists out of a cylinder around the pedestal (not in the paper)
-        "mount_clearance": {"radius": 0.3, "height": 0.1, "frames": ["forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link"]},
+        "mount_clearance": {
+            "radius": 0.3, "height": 0.1, "frames": ["forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link"],
+        },
         "fixed_catch_time": False,  # ablation: t_catch = t_base
-        "learn_start": True,  # ablation: the start configuration stays at START
+        # learn the start configuration (the paper's voluntary parameter, Sec. 1.2) or keep it at START:
+        # learning it loses in our runs with every recipe tried (docs/catching.md), so the default keeps START
+        "learn_start": False,
         "start_lr_scale": 1.0,  # the start configuration's learning rate, relative to the networks'
         "test_grid": [5, 5, 4, 5, 4, 2],  # points per axis of the 6-D test grid (4000 states)
         # widen the training boxes by this fraction of their size on every side, so that the test grid's
@@ -169,7 +172,7 @@ class Catching(Task):
         return groups + [{"params": timing, "name": "catch_time", "lr_scale": 0.0}]
 
     def after_step(self, step: int, terms: Mapping[str, float], optimizer: torch.optim.Optimizer) -> None:
-        """Blend α_ṗ and α_b in (Sec. 5.4, erratum in DESIGN.md §3); the catch-time net's lr follows."""
+        """Blend α_ṗ and α_b in (Sec. 5.4, erratum in docs/design.md); the catch-time net's lr follows."""
         if terms["position"] < float(self.options["blend_threshold"]):
             self.blend = min(float(self.options["blend_max"]), self.blend + float(self.options["blend_step"]))
         for group in optimizer.param_groups:

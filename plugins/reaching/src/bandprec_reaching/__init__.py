@@ -107,10 +107,10 @@ class Reaching(Task):
         # the test grid's faces and corners (98 of its 125 targets) lie inside the training distribution
         "sample_margin": 0.1,
     }
-    # Plain SGD on the preconditioned gradient, with the layer's default step control and the position
-    # term's curvature in H (its steps are Gauss–Newton steps, 5–10 times shorter than those of the old
-    # fixed damping λ = 30 at lr 3e-3); a cosine decay to 0 settles the last millimetres.
-    default_train = {"steps": 5000, "lr": 3e-2, "lr_schedule": "cosine", "batch_size": 16}
+    # Plain SGD on the preconditioned gradient with the layer's default step control (no damping) and the
+    # position term's curvature in H; a cosine decay to 0 settles the last millimetres. (lr 1e-2 is unstable
+    # with this network: docs/benchmarks.md.)
+    default_train = {"steps": 5000, "lr": 3e-3, "lr_schedule": "cosine", "batch_size": 16}
 
     def __init__(self, **options: object) -> None:
         super().__init__(**options)
