@@ -6,7 +6,12 @@ tests' references are independent of the code they check.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
+import pinocchio as pin
+
+from bandprec.robots import ur10_urdf
 
 DT = 0.008
 D = 6
@@ -28,3 +33,28 @@ def make_trajectory(rng: np.random.Generator, T: int, fast: bool) -> tuple[np.nd
     q_start = np.stack([q0 - v * DT, q0])
     q = q0 + np.cumsum(DT * (v + DT * np.cumsum(acc, axis=0)), axis=0)
     return q, q_start
+
+
+@functools.cache
+def ref_model() -> tuple[pin.Model, pin.Data]:
+    """Pinocchio's UR10 straight from the URDF (no armature: the references add it by hand)."""
+    model = pin.buildModelFromUrdf(str(ur10_urdf()))
+    assert np.all(model.armature == 0.0)
+    return model, model.createData()
+
+
+def ref_clip(x: np.ndarray, c: float) -> np.ndarray:
+    """The limit terms' clip (eqs. 9, 10): max(x − c, 0)/(1 − c)."""
+    return np.maximum(x - c, 0.0) / (1.0 - c)
+
+
+def central_fd(fun, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """Central differences of a scalar or array function of x: shape fun(x).shape + x.shape."""
+    f0 = np.asarray(fun(x))
+    out = np.empty(f0.shape + x.shape)
+    for idx in np.ndindex(x.shape):
+        xp, xm = x.copy(), x.copy()
+        xp[idx] += h
+        xm[idx] -= h
+        out[(Ellipsis,) + idx] = (np.asarray(fun(xp)) - np.asarray(fun(xm))) / (2.0 * h)
+    return out

@@ -16,7 +16,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import torch
-from _trajectories import ARMATURE, DT, NAMES, TAU_MAX, VEL_MAX, D, make_trajectory
+from _trajectories import ARMATURE, DT, NAMES, TAU_MAX, VEL_MAX, D, central_fd, make_trajectory, ref_clip, ref_model
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -36,19 +36,8 @@ DENSE_TOL = 1e-7
 
 
 @functools.cache
-def ref_model() -> tuple[pin.Model, pin.Data]:
-    model = pin.buildModelFromUrdf(str(ur10_urdf()))
-    assert np.all(model.armature == 0.0)
-    return model, model.createData()
-
-
-@functools.cache
 def robot() -> bandprec.Robot:
     return ur10()
-
-
-def ref_clip(x, c=C):
-    return np.maximum(x - c, 0.0) / (1.0 - c)
 
 
 def ref_clip_derivative(x, c=C):
@@ -118,8 +107,8 @@ class Reference:
         self.x, self.y = x, y
         self.res = {
             "torque": self.tau / TAU_MAX,
-            "torque_limit": ref_clip(x),
-            "velocity_limit": ref_clip(y),
+            "torque_limit": ref_clip(x, C),
+            "velocity_limit": ref_clip(y, C),
         }
         self.jac = {
             "torque": dtau / TAU_MAX[None, :, None, None],
@@ -175,16 +164,6 @@ def weighted_loss(q, q_start, weights, jerk=False) -> float:
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
-
-
-def central_fd(fun, x, h=1e-6):
-    out = np.empty(x.shape)
-    for idx in np.ndindex(x.shape):
-        xp, xm = x.copy(), x.copy()
-        xp[idx] += h
-        xm[idx] -= h
-        out[idx] = (fun(xp) - fun(xm)) / (2 * h)
-    return out
 
 
 @st.composite

@@ -13,13 +13,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import torch
-from _trajectories import ARMATURE, DT, NAMES, TAU_MAX, VEL_MAX, D, make_trajectory
+from _trajectories import ARMATURE, DT, NAMES, TAU_MAX, VEL_MAX, D, central_fd, make_trajectory, ref_clip, ref_model
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
 from bandprec.residuals import ResidualContext, RowScaled, TorqueEffort, TorqueLimit, VelocityLimit
-from bandprec.robots import ur10, ur10_urdf
+from bandprec.robots import ur10
 
 C_TAU = 0.9
 C_VEL = 0.9
@@ -32,19 +32,8 @@ SETTINGS = settings(max_examples=15, deadline=None, suppress_health_check=[Healt
 
 
 @functools.cache
-def ref_model() -> tuple[pin.Model, pin.Data]:
-    model = pin.buildModelFromUrdf(str(ur10_urdf()))
-    assert np.all(model.armature == 0.0)  # the armature is added by hand below
-    return model, model.createData()
-
-
-@functools.cache
 def robot() -> bandprec.Robot:
     return ur10()
-
-
-def ref_clip(x: np.ndarray, c: float) -> np.ndarray:
-    return np.maximum(x - c, 0.0) / (1.0 - c)
 
 
 def extended(q: np.ndarray, q_start: np.ndarray) -> np.ndarray:
@@ -92,18 +81,6 @@ def kink_margin(q: np.ndarray, q_start: np.ndarray) -> float:
 def limits_state(q: np.ndarray, q_start: np.ndarray) -> tuple[bool, bool]:
     res = ref_residuals(q, q_start)
     return bool(np.any(res["torque_limit"] > 0)), bool(np.any(res["velocity_limit"] > 0))
-
-
-def central_fd(fun, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
-    """Central differences of a scalar or array function of x: shape fun(x).shape + x.shape."""
-    f0 = np.asarray(fun(x))
-    out = np.empty(f0.shape + x.shape)
-    for idx in np.ndindex(x.shape):
-        xp, xm = x.copy(), x.copy()
-        xp[idx] += h
-        xm[idx] -= h
-        out[(Ellipsis,) + idx] = (np.asarray(fun(xp)) - np.asarray(fun(xm))) / (2.0 * h)
-    return out
 
 
 def trajectories(draw, fast: bool, batch: int, T: int, margin: float):
@@ -404,6 +381,7 @@ def test_terminal_braking_is_the_last_velocities_and_its_gradient_is_exact(seed,
     def loss(x):
         return 0.5 * float((term.residual(ResidualContext(robot(), DT, x[None], q_start)) ** 2).sum())
 
-    np.testing.assert_allclose(qt.grad.numpy()[0], central_fd(loss, q[0]), rtol=1e-6, atol=1e-6)
+    # the loss is quadratic in q, so central differences have no truncation error: a long step keeps rounding small
+    np.testing.assert_allclose(qt.grad.numpy()[0], central_fd(loss, q[0], h=1e-3), rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="knots must be a positive integer"):
         bandprec.TerminalBraking(knots=0)

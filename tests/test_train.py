@@ -112,8 +112,8 @@ def test_refuses_to_overwrite_a_run(tmp_path):
 
 def test_resume_refuses_a_changed_config(tmp_path):
     tr.train(_config(steps=2), tmp_path / "run", progress=False)
-    with pytest.raises(tr.CheckpointError, match=r"differs from the run's in \['lr'\]"):
-        tr.train(_config(steps=4, lr=1e-3), tmp_path / "run", resume=True, progress=False)
+    with pytest.raises(tr.CheckpointError, match=r"differs from the run's in \['batch_size'\]"):
+        tr.train(_config(steps=4, batch_size=3), tmp_path / "run", resume=True, progress=False)
 
 
 def test_a_kill_while_a_resume_trims_the_log_loses_no_history(tmp_path, monkeypatch):

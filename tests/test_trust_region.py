@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 from _trajectories import DT, D, make_trajectory
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
@@ -125,6 +125,9 @@ def test_low_rank_curvature_enters_by_woodbury(seed, size, u, rank, radius_decad
     radius = 10.0**radius_decades * np.linalg.norm(g) / 10
     out = trust_region_steps(band.dense_to_band(dense, u), g, radius, low_rank=[low])
     a = dense[0] + low @ low.T
+    # Woodbury solves through the band part: accurate where H + λI itself is well conditioned (the module's
+    # docstring); a near-singular H made definite only by the low-rank part is outside its contract
+    assume(np.linalg.cond(dense[0] + out.damping[0] * np.eye(size)) < 1e12)
     ref = dense_step(a, g[0], out.damping[0])
     assert np.linalg.norm(out.steps[0] - ref) <= 1e-7 * np.linalg.norm(ref)
     assert np.linalg.norm(out.steps[0]) <= radius * (1 + 1e-9)

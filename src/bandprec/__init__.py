@@ -14,8 +14,9 @@ import sys as _sys
 if "torch" not in _sys.modules and "pinocchio" not in _sys.modules:
     _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from . import band, dynamics, metrics, robots, stencil, tasks, workers
+from . import band, dynamics, errors, metrics, robots, stencil, tasks, workers
 from .band import NotPositiveDefiniteError
+from .errors import BandprecError, CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError
 from .kinematics import Kinematics
 from .layer import DynamicsLayer, StartGradient
 from .residuals import (
@@ -37,6 +38,11 @@ from .trust_region import TrustRegion
 __version__ = "0.1.0"
 
 __all__ = [
+    "BandprecError",
+    "CheckpointError",
+    "ConfigError",
+    "CorruptFileError",
+    "DivergenceError",
     "DynamicsLayer",
     "FrameAxis",
     "FramePosition",
@@ -56,10 +62,12 @@ __all__ = [
     "Trajectory",
     "TrustRegion",
     "VelocityLimit",
+    "WriteError",
     "available_tasks",
     "band",
     "default_residuals",
     "dynamics",
+    "errors",
     "load_task",
     "metrics",
     "register_task",

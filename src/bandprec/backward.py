@@ -24,7 +24,7 @@ from .residuals import Residual, ResidualContext, RowScaled
 from .robot import Robot
 from .trust_region import Steps, TrustRegion, trust_region_steps
 
-__all__ = ["Backward", "Job", "Result", "StartGradient", "gives_gradient", "weighted_loss"]
+__all__ = ["DT_MAX", "DT_MIN", "Backward", "Job", "Result", "StartGradient", "check_dt", "gives_gradient", "weighted_loss"]
 
 #: What the start knots q_{-1}, q_0 receive from the block: nothing (as the original
 #: op), or the exact, unpreconditioned gradient of the weighted dynamic loss.
@@ -34,6 +34,17 @@ StartGradient = Literal["none", "exact"]
 RETRIES = 6
 #: The smallest failure of the model the check acts on, relative to the weighted dynamic loss.
 MISMATCH = 0.01
+#: The range of the knot spacing Δt in seconds: 1 µs to 1000 s. Far beyond any robot's control rate
+#: either way, and far inside float64: accelerations scale with 1/Δt², a jerk term's with 1/Δt³, and the
+#: Gauss–Newton matrix with their squares (up to 1e36 of the joint motion's scale at DT_MIN).
+DT_MIN, DT_MAX = 1e-6, 1e3
+
+
+def check_dt(dt: object) -> float:
+    """``dt`` as a float, checked to be a number of seconds in [:data:`DT_MIN`, :data:`DT_MAX`]; else ValueError."""
+    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) or not DT_MIN <= dt <= DT_MAX:
+        raise ValueError(f"dt must be a positive number of seconds in [{DT_MIN:g}, {DT_MAX:g}], got {dt!r}")
+    return float(dt)
 
 
 class Job(NamedTuple):
@@ -117,7 +128,7 @@ class Backward:
         names = [t.name for t in terms]
         if len(set(names)) != len(names):
             raise ValueError(f"residual term names must be unique, got {names}")
-        self.robot, self.dt, self.terms, self.names = robot, dt, list(terms), names
+        self.robot, self.dt, self.terms, self.names = robot, check_dt(dt), list(terms), names
         self.damping, self.start_gradient, self.precondition, self.threads = damping, start_gradient, precondition, threads
         self.trust_region = trust_region
 
@@ -148,13 +159,37 @@ class Backward:
         return weighted_loss([residuals[k] for k in own], weights[:, own])
 
     @staticmethod
-    def jacobian(term: Residual, ctx: ResidualContext) -> RowScaled:
-        """A term's Jacobian as a :class:`RowScaled` (a plain array has unit row scales)."""
+    def jacobian(term: Residual, ctx: ResidualContext, rows: int) -> RowScaled:
+        """A term's Jacobian as a :class:`RowScaled` (a plain array has unit row scales), its shape checked.
+
+        ``rows``: m, the size of the term's residual r_t. The base must be ``[B, T+1, m, S, D]`` (S the
+        term's offsets), its first two axes possibly 1 (the same for every sample, every knot); the
+        scale of a :class:`RowScaled` ``[B, T+1, m]``, any axis possibly 1. Anything else (a missing
+        axis, m given as 1) would broadcast into a wrong gradient, and raises ValueError.
+        """
         jac = term.jacobian(ctx)
         if isinstance(jac, RowScaled):
-            return jac
-        jac = np.asarray(jac, dtype=np.float64)
-        return RowScaled(np.ones(jac.shape[:3]), jac)
+            base, scale = np.asarray(jac.base, dtype=np.float64), np.asarray(jac.scale, dtype=np.float64)
+        else:
+            base = np.asarray(jac, dtype=np.float64)
+            scale = None
+        lead = (ctx.batch, ctx.knots)
+        expected = [*lead, rows, len(term.offsets), ctx.robot.dof]
+        if base.ndim != 5 or tuple(base.shape[2:]) != tuple(expected[2:]) or any(
+            n not in (1, want) for n, want in zip(base.shape[:2], lead)
+        ):
+            raise ValueError(
+                f"residual {term.name!r} returned a Jacobian of shape {base.shape}, expected {expected} "
+                "(its first two axes may be 1)"
+            )
+        if scale is None:
+            return RowScaled(np.ones(base.shape[:3]), base)
+        if scale.ndim != 3 or any(n not in (1, want) for n, want in zip(scale.shape, (*lead, rows))):
+            raise ValueError(
+                f"residual {term.name!r} returned a RowScaled Jacobian whose scale has shape {scale.shape}, expected "
+                f"{[*lead, rows]} (any axis may be 1)"
+            )
+        return jac if (scale is jac.scale and base is jac.base) else RowScaled(scale, base)
 
     def linearize(
         self,
@@ -172,17 +207,8 @@ class Backward:
         """
         groups: dict[int, list] = {}
         for k, (term, r) in enumerate(zip(self.terms, residuals)):
-            jac = self.jacobian(term, ctx)
+            jac = self.jacobian(term, ctx, r.shape[2])
             expected = r.shape + (len(term.offsets), ctx.robot.dof)
-            try:
-                shape_ok = np.broadcast_shapes(jac.base.shape, expected) == expected
-                shape_ok &= np.broadcast_shapes(jac.scale.shape, r.shape) == r.shape
-            except ValueError:
-                shape_ok = False
-            if not shape_ok:
-                raise ValueError(
-                    f"residual {term.name!r} returned a Jacobian of shape {jac.base.shape}, expected {expected}"
-                )
             w = weights[:, k, None, None]
             entry = groups.setdefault(id(jac.base), [jac.base, 0.0, 0.0, 0.0, tuple(term.offsets), expected])
             if entry[4] != tuple(term.offsets):
@@ -325,7 +351,8 @@ class Backward:
             if not bad.any():
                 break
             for k, term in enumerate(self.terms):
-                now, later = self.jacobian(term, sub), self.jacobian(term, ahead)
+                rows = residuals[k].shape[2]
+                now, later = self.jacobian(term, sub, rows), self.jacobian(term, ahead, rows)
                 shape = residuals[k][todo].shape
                 scale_now, scale_later = np.broadcast_to(now.scale, shape), np.broadcast_to(later.scale, shape)
                 learn = bad & ~taken[todo]  # where the steps are taken as they are, the radius shrinks instead

@@ -3,6 +3,11 @@
 A plugin adds a subcommand through the entry-point group ``bandprec.commands``: the
 entry point is a function ``add(subparsers)`` that adds a parser whose defaults set
 ``func`` to a callable taking the parsed arguments and returning an exit code.
+
+Errors: an expected one (a :class:`bandprec.errors.BandprecError`, ``OSError``, ``FloatingPointError``,
+``ImportError``, or a ``ValueError`` raised in bandprec's or a plugin's own code) is printed as one
+line ``bandprec: error: …`` with exit code 2; anything else is an internal error (exit code 1,
+``--traceback`` shows it). :mod:`bandprec.errors` states the rule in full.
 """
 
 from __future__ import annotations
@@ -16,13 +21,21 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["main"]
+from .errors import BandprecError, CommandError, ConfigError
+
+__all__ = ["CommandError", "main"]
 
 COMMANDS_GROUP = "bandprec.commands"
+TASKS_GROUP = "bandprec.tasks"
 
 
-class CommandError(Exception):
-    """An error to report in one line, with exit code 2."""
+def _path(value: str | None, what: str) -> Path | None:
+    """``value`` as a path; an empty one (``--out ''``) is refused rather than read as the default."""
+    if value is None:
+        return None
+    if not value.strip():
+        raise CommandError(f"{what} must not be empty")
+    return Path(value)
 
 
 def _cmd_tasks(args: argparse.Namespace) -> int:
@@ -39,20 +52,23 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from .train import TrainConfig, load_config, resolve_config, train
+    from .config import TrainConfig, load_config, resolve_config
+    from .rundir import RunDir, read_run_config
+    from .train import train
 
-    data: dict = load_config(args.config) if args.config else {}
+    run_dir = _path(args.out, "--out") or Path("runs") / args.task
+    config_file = _path(args.config, "--config")
+    data: dict = load_config(config_file) if config_file is not None else {}
     if "task" in data and data["task"] != args.task:
         raise CommandError(f"the config file names task {data['task']!r}, the command {args.task!r}")
     data["task"] = args.task
-    for key in ("steps", "seed", "workers"):
+    for key in ("steps", "seed", "workers", "lr", "lr_decay", "lr_decay_every"):
         if getattr(args, key) is not None:
             data[key] = getattr(args, key)
     if args.no_precondition:
         data["precondition"] = False
-    run_dir = Path(args.out) if args.out else Path("runs") / args.task
-    if args.resume and (run_dir / "config.json").is_file() and not args.config:
-        saved = json.loads((run_dir / "config.json").read_text())
+    if args.resume and RunDir(run_dir).config.is_file() and config_file is None:
+        saved, _changes = read_run_config(run_dir)  # the run's config; the flags change it (checked by train)
         data = {**saved, **{k: v for k, v in data.items() if k != "task"}}
     config: TrainConfig = resolve_config(data)
     result = train(config, run_dir, resume=args.resume, progress=not args.quiet)
@@ -64,18 +80,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from .train import load_run
+    from .rundir import RunDir, _write_atomic, load_run
 
-    config, task, model = load_run(args.run_dir)
+    run_dir = _path(args.run_dir, "the run directory")
+    config, task, model = load_run(run_dir)
     metrics = task.evaluate(model, task.test_inputs())
+    out = RunDir(run_dir).eval
+    _write_atomic(out, (json.dumps(metrics, indent=2) + "\n").encode())  # before printing: `| head` may close stdout
     width = max(len(k) for k in metrics)
     print(f"{'metric':{width}s}  value")
     for k, v in metrics.items():
         print(f"{k:{width}s}  {v:.6g}")
-    out = Path(args.run_dir) / "eval.json"
-    tmp = out.with_name(".eval.json.tmp")
-    tmp.write_text(json.dumps(metrics, indent=2) + "\n")
-    os.replace(tmp, out)
     print(f"written to {out}")
     return 0
 
@@ -83,7 +98,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _default_steps() -> str:
     """The installed tasks' default run lengths, for ``train --help``."""
     from . import tasks
-    from .train import TrainConfig
+    from .config import TrainConfig
 
     tasks.available_tasks()
     fallback = TrainConfig.__dataclass_fields__["steps"].default
@@ -111,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default: runs/TASK)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument("--lr", type=float, help="learning rate (may change on --resume; the change is logged in config.json)")
+    p.add_argument("--lr-decay", type=float, help="step schedule: the factor per --lr-decay-every steps (may change on resume)")
+    p.add_argument("--lr-decay-every", type=int, help="step schedule: steps between decays (may change on resume)")
     p.add_argument("--workers", type=int, help="helper processes for the dynamics backward (default: 1 on ≥ 2 cores)")
     p.add_argument("--no-precondition", action="store_true", help="plain gradient instead of H⁻¹g (for comparison)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -119,6 +137,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="evaluate a trained run", description="Print a run's test-set metrics; writes eval.json.")
     p.add_argument("run_dir", help="run directory written by bandprec train")
     p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser(
+        "show", help="replay a run's test-set trajectories in 3-D",
+        description="Write an interactive 3-D replay of the first test-set trajectories of a trained run: one offline "
+        "HTML file with the robot's meshes, the trajectories played one after another (needs pip install 'bandprec[viz]').",
+    )
+    p.add_argument("run_dir", help="run directory written by bandprec train")
+    p.add_argument("--html", metavar="FILE", required=True, help="the HTML file to write")
+    p.add_argument("--count", type=int, default=5, help="number of test-set trajectories (default 5)")
+    p.add_argument("--urdf", help="the URDF with the robot's meshes (default: the ready-made UR10's or Panda's)")
+    p.set_defaults(func=_cmd_show)
 
     p = sub.add_parser(
         "plot", help="draw a run's training curves",
@@ -136,9 +165,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _cmd_show(args: argparse.Namespace) -> int:
+    from .viewer import replay_run
+
+    run_dir = _path(args.run_dir, "the run directory")
+    html = _path(args.html, "--html")
+    options = {"urdf": _path(args.urdf, "--urdf")} if args.urdf else {}
+    replay = replay_run(run_dir, html, count=args.count, **options)
+    print(f"written {replay.path}: {replay.knots} robot poses, {replay.duration:.2f} s ({replay.size / 1e6:.1f} MB; "
+          "open it in a browser)")
+    return 0
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
     from .plots import plot_run
 
+    _path(args.run_dir, "the run directory")
+    _path(args.out, "--out")
     print(f"written {plot_run(args.run_dir, args.out)}")
     return 0
 
@@ -147,13 +190,52 @@ def _one_line_warning(message: Warning | str, category: type[Warning], *args: ob
     return f"bandprec: warning: {message}\n"
 
 
+def _own_packages() -> set[str]:
+    """The top-level packages whose code is bandprec's or a plugin's (installed or registered)."""
+    from . import tasks
+
+    own = {"bandprec", "__main__"}
+    for group in (TASKS_GROUP, COMMANDS_GROUP):
+        for ep in importlib.metadata.entry_points(group=group):
+            own.add(ep.value.split(":", 1)[0].split(".", 1)[0])
+    for factory in tasks._registry.values():
+        module = getattr(factory, "__module__", None)
+        if isinstance(module, str):
+            own.add(module.split(".", 1)[0])
+    return own
+
+
+def _raised_in_own_code(exc: BaseException) -> bool:
+    """Whether the last frame of ``exc``'s traceback lies in bandprec's or a plugin's code."""
+    tb = exc.__traceback__
+    if tb is None:
+        return True
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    top = str(tb.tb_frame.f_globals.get("__name__", "")).split(".", 1)[0]
+    return top.startswith("bandprec_") or top in _own_packages()
+
+
+def _expected(exc: BaseException) -> bool:
+    """Whether ``exc`` reports a problem the user can fix (one line), not a bug (see :mod:`bandprec.errors`)."""
+    if isinstance(exc, (BandprecError, OSError, FloatingPointError, ImportError)):
+        return True
+    return isinstance(exc, ValueError) and _raised_in_own_code(exc)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``bandprec`` command; returns the exit code."""
     warnings.formatwarning = _one_line_warning  # a command's warnings are one line each, without source lines
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:  # loading the plugins' entry points takes a moment: a Ctrl-C then is no traceback either
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        print("bandprec: interrupted", file=sys.stderr)
+        return 130
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # here, not at exit: a closed pipe then raises where it is handled
+        return code
     except BrokenPipeError:  # the reader of our output went away (`bandprec eval … | head`): not an error
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes stdout at exit
@@ -164,10 +246,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:
         if args.traceback:
             raise
-        expected = isinstance(exc, (CommandError, ValueError, OSError, FloatingPointError, ImportError))
+        expected = _expected(exc)
         kind = "error" if expected else f"internal error ({type(exc).__name__}; rerun with --traceback)"
-        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"bandprec: {kind}: {message}", file=sys.stderr)
+        lines = str(exc).strip().splitlines() or [type(exc).__name__]
+        # a config error lists one problem per line (task options, say): all of them; anything else: its first line
+        for line in lines if isinstance(exc, ConfigError) else lines[:1]:
+            print(f"bandprec: {kind}: {line}", file=sys.stderr)
         return 2 if expected else 1
 
 

@@ -24,12 +24,12 @@ import torch
 from torch import nn
 
 from . import band
-from .backward import Backward, Job, Result, StartGradient, gives_gradient
+from .backward import Backward, Job, Result, StartGradient, check_dt, gives_gradient
 from .residuals import Residual, ResidualContext, default_residuals
 from .robot import Robot
 from .secant import StepMemory
 from .trust_region import Steps, TrustRegion
-from .workers import BatchWorkers
+from .workers import BatchWorkers, check_workers
 
 __all__ = ["DynamicsLayer", "StartGradient"]
 
@@ -40,11 +40,16 @@ class _DynamicsFunction(torch.autograd.Function):
         ctx: Any, q: torch.Tensor, q_start: torch.Tensor, layer: DynamicsLayer, data: dict[str, np.ndarray]
     ) -> tuple[torch.Tensor, ...]:
         spec = layer._spec
-        rctx = spec.context(q.detach().cpu().numpy(), q_start.detach().cpu().numpy(), data)
-        residuals = spec.residuals(rctx)
+        # the forward's own copies: q changed in place before the backward must not change its gradient
+        rctx = spec.context(np.array(q.detach().cpu().numpy()), np.array(q_start.detach().cpu().numpy()), data)
+        with _overflow_checked():
+            residuals = spec.residuals(rctx)
+            losses = spec.losses(residuals)
+        _check_losses(losses, spec.names)
         ctx.state = (layer, rctx, residuals)
+        ctx.plan = None  # the step memory's plan of the first backward, which a second one reuses
         ctx.device = q.device
-        return (q.clone(),) + tuple(torch.from_numpy(loss).to(q.device) for loss in spec.losses(residuals))
+        return (q.clone(),) + tuple(torch.from_numpy(loss).to(q.device) for loss in losses)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -56,11 +61,47 @@ class _DynamicsFunction(torch.autograd.Function):
         if not np.all(np.isfinite(task)):
             raise ValueError("the gradient reaching q_out (the task loss) is not finite")
         job = Job(rctx.q, rctx.q_start, weights, task, bool(ctx.needs_input_grad[1]), rctx.data)
-        result = layer._gradients(rctx, residuals, job)
-        ctx.state = None
+        with _overflow_checked():
+            result, ctx.plan = layer._gradients(rctx, residuals, job, ctx.plan)
+        _check_gradients(result)
         grad_q_t = torch.from_numpy(result.grad).to(ctx.device)
         grad_s_t = None if result.grad_start is None else torch.from_numpy(result.grad_start).to(ctx.device)
         return grad_q_t, grad_s_t, None, None
+
+
+def _overflow_checked() -> np.errstate:
+    """NumPy's overflow warnings left out where the results are checked for finiteness (below) instead."""
+    return np.errstate(over="ignore", invalid="ignore", divide="ignore")
+
+
+_FAR_OUT = "its numbers overflow float64: the trajectory lies far outside the robot's range of motion"
+
+
+def _first_bad(*arrays: np.ndarray | None) -> int | None:
+    """The first batch element with a NaN or an infinity in any of ``arrays`` ([B, ...] each), or None."""
+    bad = np.zeros(len(next(a for a in arrays if a is not None)), dtype=bool)
+    for a in arrays:
+        if a is not None:
+            bad |= ~np.isfinite(a).reshape(len(a), -1).all(axis=1)
+    return int(np.argmax(bad)) if bad.any() else None
+
+
+def _check_losses(losses: list[np.ndarray], names: list[str]) -> None:
+    """A finite input whose losses are not finite (q ~ 1e100 rad, say) raises FloatingPointError, not NaN."""
+    for loss, name in zip(losses, names):
+        b = _first_bad(loss)
+        if b is not None:
+            raise FloatingPointError(f"the {name!r} loss of batch element {b} is {loss[b]}: {_FAR_OUT}")
+
+
+def _check_gradients(result: Result) -> None:
+    """A backward whose gradient is not finite (a step that overflows) raises FloatingPointError, not NaN."""
+    b = _first_bad(result.grad, result.grad_start)
+    if b is not None:
+        raise FloatingPointError(
+            f"the gradient of batch element {b} is not finite: {_FAR_OUT}, or its loss weights or task gradient are "
+            "too large"
+        )
 
 
 def _check_weights(weights: np.ndarray, names: list[str]) -> None:
@@ -80,7 +121,8 @@ class DynamicsLayer(nn.Module):
 
     Args:
         robot: the robot (limits, armature).
-        dt: knot spacing ΔT in seconds (the paper: 0.008).
+        dt: knot spacing ΔT in seconds (the paper: 0.008), in [:data:`~bandprec.backward.DT_MIN`,
+            :data:`~bandprec.backward.DT_MAX`].
         torque_limit_fraction: c_τ* of eq. 9.
         velocity_limit_fraction: c_q̇* of eq. 10.
         damping: λ ≥ 0 added to the diagonal of every H_b: the smallest damping with the
@@ -94,7 +136,8 @@ class DynamicsLayer(nn.Module):
             Σ_k w_k ∇L_k + g (the same loss, no H⁻¹), to measure what H⁻¹ is worth.
         threads: threads for Pinocchio's ``rneaInParallel`` (default: usable cores).
         workers: helper processes that take shares of the batch in the backward
-            (0: all in this process); see :mod:`bandprec.workers`.
+            (0: all in this process; at most :func:`bandprec.workers.max_workers`); see
+            :mod:`bandprec.workers`, also for what happens when a helper fails.
     """
 
     def __init__(
@@ -115,16 +158,14 @@ class DynamicsLayer(nn.Module):
         super().__init__()
         if not isinstance(robot, Robot):
             raise ValueError(f"robot must be a bandprec.Robot, got {type(robot).__name__}")
-        if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        check_dt(dt)
         if isinstance(damping, bool) or not (isinstance(damping, (int, float)) and np.isfinite(damping) and damping >= 0):
             raise ValueError(f"damping must be a non-negative number, got {damping!r}")
         if start_gradient not in ("none", "exact"):
             raise ValueError(f"start_gradient must be 'none' or 'exact', got {start_gradient!r}")
         if threads is not None and (int(threads) != threads or threads < 1):
             raise ValueError(f"threads must be a positive integer, got {threads!r}")
-        if isinstance(workers, bool) or int(workers) != workers or workers < 0:
-            raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
+        workers = check_workers(workers)
         if trust_region is not None and not isinstance(trust_region, TrustRegion):
             raise TypeError(f"trust_region must be a bandprec.TrustRegion or None, got {type(trust_region).__name__}")
         if residuals is None:
@@ -185,7 +226,7 @@ class DynamicsLayer(nn.Module):
         for key, value in (data or {}).items():
             if isinstance(value, torch.Tensor):
                 value = value.detach().to("cpu", torch.float64).numpy()
-            arr = np.asarray(value, dtype=np.float64)
+            arr = np.array(value, dtype=np.float64)  # a copy, as of q: the backward sees the forward's data
             if arr.ndim == 0 or arr.shape[0] != batch:
                 raise ValueError(f"data[{key!r}] must have one entry per trajectory ([{batch}, ...]), got shape {arr.shape}")
             if not np.all(np.isfinite(arr)):
@@ -219,20 +260,30 @@ class DynamicsLayer(nn.Module):
             raise ValueError("q_start contains NaN or Inf")
         return q_start
 
-    def _gradients(self, rctx: ResidualContext, residuals: list[np.ndarray], job: Job) -> Result:
-        """The backward of the batch: the step memory's radii and curvature in, its record out."""
+    def _gradients(
+        self, rctx: ResidualContext, residuals: list[np.ndarray], job: Job, plan: tuple | None = None
+    ) -> tuple[Result, tuple | None]:
+        """The backward of the batch: the step memory's radii and curvature in, its record out; and the plan.
+
+        ``plan``: the (radius, low_rank, taken) of an earlier backward through the same forward. A
+        second backward reuses it and teaches the memory nothing, so that it gives the same result.
+        """
         if self._memory is None:
-            return self._backward(rctx, residuals, job)
-        bsz = rctx.batch
-        initial = self._spec.trust_region.radius * np.sqrt(rctx.q.shape[1])
-        radius, low_rank, taken = self._memory.plan(
-            rctx.q.reshape(bsz, -1), job.task.reshape(bsz, -1), self._spec.own_loss(residuals, job.weights), job.weights,
-            initial,
-        )
+            return self._backward(rctx, residuals, job), None
+        again = plan is not None
+        if not again:
+            bsz = rctx.batch
+            initial = self._spec.trust_region.radius * np.sqrt(rctx.q.shape[1])
+            plan = self._memory.plan(
+                rctx.q.reshape(bsz, -1), job.task.reshape(bsz, -1), self._spec.own_loss(residuals, job.weights),
+                job.weights, initial,
+            )
+        radius, low_rank, taken = plan
         result = self._backward(rctx, residuals, job._replace(radius=radius, low_rank=low_rank, taken=taken))
-        self._memory.record(result.steps, result.gradient_dot_step, result.radius)
+        if not again:
+            self._memory.record(result.steps, result.gradient_dot_step, result.radius)
         self.last_steps = result.steps
-        return result
+        return result, plan
 
     def _backward(self, rctx: ResidualContext, residuals: list[np.ndarray], job: Job) -> Result:
         """The backward of the batch, its shares spread over the helper processes."""
@@ -240,21 +291,25 @@ class DynamicsLayer(nn.Module):
             return self._spec.run(job, rctx, residuals)
         *theirs, own = self._pool.shares(rctx.batch)
         busy = [k for k, sl in enumerate(theirs) if sl.stop > sl.start]
-        for k in busy:
-            self._pool.submit(k, job.share(theirs[k]))
         jobs = [(None, own.start)] + [(k, theirs[k].start) for k in busy]  # own share while the helpers work
         parts, errors = [], []
-        for k, start in jobs:  # every helper's reply is collected, even after an error
-            try:
-                if k is None:
-                    part = self._spec.run(job.share(own), rctx.subset(own), [r[own] for r in residuals])
-                else:
-                    part = self._pool.result(k)
-                parts.append((start, part))
-            except band.NotPositiveDefiniteError as exc:  # name the sample in the whole batch
-                errors.append(band.NotPositiveDefiniteError(exc.sample + start, exc.minor, exc.size, exc.reason))
-            except Exception as exc:
-                errors.append(exc)
+        try:
+            for k in busy:
+                self._pool.submit(k, job.share(theirs[k]))
+            for k, start in jobs:  # every helper's reply is collected, even after an error
+                try:
+                    if k is None:
+                        part = self._spec.run(job.share(own), rctx.subset(own), [r[own] for r in residuals])
+                    else:
+                        part = self._pool.result(k)
+                    parts.append((start, part))
+                except band.NotPositiveDefiniteError as exc:  # name the sample in the whole batch
+                    errors.append(band.NotPositiveDefiniteError(exc.sample + start, exc.minor, exc.size, exc.reason))
+                except Exception as exc:
+                    errors.append(exc)
+        except BaseException:  # an interrupt (or a failed submit): no helper may keep a reply for a later call
+            self._pool.cancel()
+            raise
         if errors:
             raise errors[0]
         return Result.concatenate([p for _, p in sorted(parts, key=lambda sp: sp[0])])

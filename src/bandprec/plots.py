@@ -8,12 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .rundir import RunDir
+
 __all__ = ["load_log", "plot_run", "pyplot", "save_figure"]
 
 
 def load_log(run_dir: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """The columns of ``RUN_DIR/log.csv`` as float arrays."""
-    path = Path(run_dir) / "log.csv"
+    path = RunDir(run_dir).log
     if not path.is_file():
         raise FileNotFoundError(f"no training log at {path} (is {run_dir} a bandprec run directory?)")
     with path.open(newline="") as fh:

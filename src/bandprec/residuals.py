@@ -260,6 +260,9 @@ class TerminalBraking:
 
 
 def _fraction(name: str, value: float) -> float:
+    """``value`` as a float, if it is a number in [0, 1) (not a string or a bool)."""
+    if isinstance(value, (bool, str)) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{name} must be a number in [0, 1), got {value!r} ({type(value).__name__})")
     value = float(value)
     if not 0.0 <= value < 1.0:
         raise ValueError(f"{name} must lie in [0, 1), got {value}")

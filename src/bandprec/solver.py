@@ -95,7 +95,7 @@ def solve(
         raise ValueError("curvature-only terms stand for a part of task_loss, but no task_loss was given")
     arrays = {k: np.asarray(v.detach().numpy() if isinstance(v, torch.Tensor) else v, dtype=np.float64)
               for k, v in (data or {}).items()}
-    spec = Backward(robot, float(dt), terms, 0.0, "none", True, None, None)
+    spec = Backward(robot, dt, terms, 0.0, "none", True, None, None)  # dt checked there
 
     def evaluate(x: np.ndarray, need_gradient: bool) -> tuple[np.ndarray, np.ndarray | None, list[np.ndarray]]:
         ctx = spec.context(x, q_start, arrays)

@@ -7,8 +7,10 @@ task loss, so where it is flat and the task gradient is not, the undamped step (
 huge. :func:`trust_region_steps` picks the smallest λ_b ≥ λ_min with ‖s_b‖ ≤ Δ_b by the
 Moré–Sorensen iteration: Newton's method on 1/Δ − 1/‖s(λ)‖, one band Cholesky factorization
 per iterate (O(T) each; two to four iterates are typical). A low-rank part enters by the
-Woodbury identity, so A_b is never formed. Where the step with λ_min lies inside the region,
-it is returned as it is.
+Woodbury identity, so A_b is never formed; it solves through H_b + λI, so it is accurate
+where that is well conditioned (condition ≲ 10¹²; one step of iterative refinement follows),
+not where H_b is near-singular and only the low-rank part makes A_b definite. Where the step
+with λ_min lies inside the region, it is returned as it is.
 """
 
 from __future__ import annotations
@@ -186,8 +188,10 @@ def _step(
             hi = min(hi, lam)
         else:
             lo = max(lo, lam)
-        # Newton on 1/Δ − 1/‖s(λ)‖: d‖s‖/dλ = −sᵀ(A + λI)⁻¹s / ‖s‖
-        lam_next = lam + ns**2 / float(s @ system.solve(s)) * (ns - target) / target
+        # Newton on 1/Δ − 1/‖s(λ)‖: d‖s‖/dλ = −sᵀ(A + λI)⁻¹s / ‖s‖; in NumPy's arithmetic, so that a curvature that
+        # underflows to 0 or a step that overflows gives inf or NaN (and a bisection) rather than an exception
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            lam_next = float(lam + np.float64(ns) ** 2 / np.float64(s @ system.solve(s)) * (ns - target) / target)
         lam = lam_next if lo < lam_next < hi else _between(lo, hi)
         if hi - lo <= 1e-12 * hi:
             break
