@@ -175,7 +175,7 @@ def main() -> None:
         lines.append(f"| ball radius {r * 1e3:.1f} mm (plans made for {planned * 1e3:.1f} mm) | {pct(result.success_rate)} |")
 
     speed, along, reach = bat_speeds(catcher, plan)
-    served = plan.ok
+    served = plan.served
     lines += [
         "",
         f"### The impact ({label0}, random throws, our refinement)",

@@ -71,7 +71,8 @@ def test_kinematic_correction_keeps_the_start_and_extras_and_does_not_touch_its_
     before = traj.q.clone()
     fixed = kinematic_correction(TASK, traj)
     torch.testing.assert_close(traj.q, before, rtol=0, atol=0)
-    assert fixed.q_start is traj.q_start and fixed.extras.keys() == traj.extras.keys() | {"refined"}
+    assert fixed.q_start is traj.q_start and fixed.extras.keys() == traj.extras.keys() | {"refined", "catch_error"}
+    torch.testing.assert_close(fixed.extras["catch_error"], catch_error(TASK, fixed), rtol=0, atol=1e-12)
     with torch.no_grad():  # an untrained model rests at START: the correction moves it onto the ball
         model = TASK.build_model()
         throws = sample_throws(5, torch.Generator().manual_seed(2))
@@ -117,5 +118,6 @@ def test_unreachable_catch_points_keep_the_network_plan():
                       {"t_catch": traj.extras["t_catch"].expand(2), "p_catch": torch.cat([traj.extras["p_catch"] + 0.02, far])})
     fixed = kinematic_correction(TASK, both)
     assert fixed.extras["refined"].tolist() == [True, False]
+    torch.testing.assert_close(fixed.extras["catch_error"], catch_error(TASK, fixed), rtol=0, atol=1e-12)
     torch.testing.assert_close(fixed.q[1], both.q[1], rtol=0, atol=0)
     assert catch_error(TASK, fixed)[0].item() < 1e-6

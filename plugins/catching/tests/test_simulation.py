@@ -118,8 +118,8 @@ def test_the_bat_follows_the_plan(shipped_plan):
 
 
 def test_throws_that_cannot_be_served_are_not_simulated(shipped_plan):
-    plan = dataclasses.replace(shipped_plan, ok=shipped_plan.ok.copy())
-    plan.ok[1] = False
+    plan = dataclasses.replace(shipped_plan, ok=shipped_plan.ok.copy(), served=shipped_plan.served.copy())
+    plan.ok[1] = plan.served[1] = False
     result = sim_.simulate(plan)
     assert result.verdict[1] == sim_.NOT_SERVED
     assert result.served == 2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 
 import numpy as np
 
@@ -13,7 +14,9 @@ __all__ = ["add", "add_simulate"]
 def add(subparsers: argparse._SubParsersAction) -> None:
     """Add ``catch`` to the ``bandprec`` command (entry point of the group ``bandprec.commands``)."""
     p = subparsers.add_parser(
-        "catch", help="plan a catch for one throw", description="Plan a catch with a trained model and print a summary."
+        "catch", help="plan a catch for one throw",
+        description="Plan a catch with a trained model and print a summary. Exit status: 0 if the plan is expected "
+        "to catch, 3 if it is not (beyond --tolerance; its figures are printed), 1 if the throw cannot be served.",
     )
     p.add_argument("--position", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"), help="ball position at t = 0 (m)")
     p.add_argument(
@@ -22,8 +25,41 @@ def add(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--model", help="model file or run directory (default: the shipped model)")
     _refine_arguments(p)
     p.add_argument("--plot", metavar="DIR", help="simulate the catch and write catch.png, joints.png and catch.gif to DIR")
+    p.add_argument("--html", metavar="FILE", help="write an interactive 3-D replay of the catch (one offline HTML file with "
+                   "the robot's meshes), simulated in MuJoCo; needs pip install 'bandprec[viz]'")
+    p.add_argument("--tolerance", type=float, default=None, metavar="MM",
+                   help="the largest bat–ball distance at the catch of a plan expected to catch (default 20 mm); "
+                   "beyond it the command exits with 3")
     _contact_arguments(p)
     p.set_defaults(func=_run)
+
+
+def _check_output_file(path: str, flag: str) -> None:
+    """Refuse an output file that could not be written (before any work is done)."""
+    target = Path(path)
+    parent = target.parent
+    if target.is_dir():
+        raise ValueError(f"{flag} {path}: is a directory, not a file")
+    if not parent.is_dir():
+        raise ValueError(f"{flag} {path}: there is no directory {parent}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: the directory {parent} is not writable")
+    if target.exists() and not os.access(target, os.W_OK):
+        raise ValueError(f"{flag} {path}: the file is not writable")
+
+
+def _check_output_dir(path: str, flag: str) -> None:
+    """Refuse an output directory that could not be made or written (before any work is done)."""
+    target = Path(path)
+    if target.exists() and not target.is_dir():
+        raise ValueError(f"{flag} {path}: is not a directory")
+    existing = target
+    while not existing.exists():  # the directory is made with its parents: the nearest existing one must be writable
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(f"{flag} {path}: {existing} is not a directory")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: the directory {existing} is not writable")
 
 
 def _refine_arguments(p: argparse.ArgumentParser) -> None:
@@ -62,6 +98,8 @@ def add_simulate(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--grid", action="store_true", help="every k-th state of the task's test grid instead of random throws")
     _refine_arguments(p)
     p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    p.add_argument("--html", metavar="DIR", help="write interactive 3-D replays of the first throw of each verdict to DIR "
+                   "(throw_0007_caught.html, …); needs pip install 'bandprec[viz]'")
     p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="processes (default: the cores, at most 4)")
     _contact_arguments(p)
     p.set_defaults(func=_simulate)
@@ -78,6 +116,13 @@ def _simulate(args: argparse.Namespace) -> int:
 
     if args.throws < 1:
         raise ValueError(f"--throws must be a positive number, got {args.throws}")
+    if args.json:
+        _check_output_file(args.json, "--json")
+    if args.html:
+        from bandprec.viewer import require_meshcat
+
+        _check_output_dir(args.html, "--html")
+        require_meshcat()
     contact = _contact(args)
     catcher = Catcher.load(args.model)
     if args.grid:
@@ -106,30 +151,42 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(summary, fh, indent=2)
+    if args.html:
+        from .replay import write_replays
+
+        for path in write_replays(plan, result, args.html, contact):
+            print(f"written {path}")
     return 0
 
 
 def _run(args: argparse.Namespace) -> int:
     import bandprec
 
-    from .evaluation import catch_error
-    from .planner import Catcher
+    from .planner import CATCH_TOLERANCE, Catcher
 
+    if args.plot:
+        _check_output_dir(args.plot, "--plot")
+    if args.html:
+        from bandprec.viewer import require_meshcat
+
+        _check_output_file(args.html, "--html")
+        require_meshcat()
+    tolerance = CATCH_TOLERANCE if args.tolerance is None else args.tolerance * 1e-3
+    if not tolerance >= 0:
+        raise ValueError(f"--tolerance must be a non-negative number of millimetres, got {args.tolerance}")
     catcher = Catcher.load(args.model)
-    plan = catcher.plan(np.array([args.position]), np.array([args.velocity]), refine=args.refine)
-    if not plan.ok[0]:
-        print("this throw cannot be served: the ball never crosses z = 0 or lies far outside the trained range")
+    plan = catcher.plan(np.array([args.position]), np.array([args.velocity]), refine=args.refine, tolerance=tolerance)
+    if not plan.served[0]:
+        print(f"this throw cannot be served: {plan.reason[0]}")
         return 1
     traj = plan.trajectory()
-    error = float(catch_error(catcher.task, traj)[0]) * 1e3
     torque, velocity = bandprec.metrics.limit_ratios(catcher.task.robot, plan.dt, traj.q, traj.q_start)
     print(f"catch at t = {plan.t_catch[0]:.3f} s, ball at {np.round(plan.p_catch[0], 3).tolist()} m "
           f"moving {np.round(plan.v_catch[0], 2).tolist()} m/s")
-    print(f"bat–ball distance at the catch: {error:.1f} mm")
+    print(f"bat–ball distance at the catch: {1e3 * plan.catch_error[0]:.1f} mm")
     print(f"peak torque {100 * torque[0]:.0f} % and peak velocity {100 * velocity[0]:.0f} % of the limits")
     print(f"trajectory: {plan.q.shape[1]} knots at {1 / plan.dt:.0f} Hz from start {np.round(plan.q_start, 3).tolist()} rad")
-    if args.plot:
-        from .pictures import save_pictures
+    if args.plot or args.html:
         from .simulation import simulate
 
         result = simulate(plan, _contact(args), record=True)
@@ -139,6 +196,17 @@ def _run(args: argparse.Namespace) -> int:
                   f"impact {result.impact_speed[0]:.2f} m/s relative to the bat)")
         else:
             print(f"simulated: {result.verdict[0]}")
+    if args.plot:
+        from .pictures import save_pictures
+
         for path in save_pictures(plan, 0, recording, args.plot):
             print(f"written {path}")
+    if args.html:
+        from .replay import replay_html
+
+        replay = replay_html(plan, args.html, 0, result, contact=_contact(args))
+        print(f"written {replay.path} ({replay.size / 1e6:.1f} MB, {replay.duration:.2f} s; open it in a browser)")
+    if not plan.ok[0]:
+        print(f"this plan is not expected to catch: {plan.reason[0]}")
+        return 3
     return 0

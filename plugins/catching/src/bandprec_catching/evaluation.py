@@ -12,7 +12,7 @@ from torch import nn
 
 from bandprec import DynamicsLayer, Trajectory
 
-from .loss import at_time
+from .interpolation import at_time
 from .refinement import kinematic_correction, network_passes, refine
 
 if TYPE_CHECKING:

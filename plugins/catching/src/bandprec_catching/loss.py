@@ -7,24 +7,9 @@ import torch
 from bandprec import Kinematics
 
 from .ball import GRAVITY
+from .interpolation import at_time
 
 __all__ = ["at_time", "balance", "catch_terms", "mount_clearance", "shoulder_lift"]
-
-
-def at_time(q: torch.Tensor, q_start: torch.Tensor, t: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """q(t) (eq. 4, linear between knots) and q̇(t) (eq. 5, the difference quotient around t).
-
-    ``q`` ``[B, T, D]`` (knots 1..T), ``q_start`` ``[B, D]`` (knot 0), ``t`` ``[B]`` seconds;
-    differentiable in q and t. Beyond knot T the trajectory rests at q_T.
-    """
-    knots = torch.cat([q_start[:, None], q, q[:, -1:]], dim=1)  # knots 0..T+1
-    s = (t / dt).clamp(0.0, q.shape[1])
-    k = torch.floor(s).long().clamp(max=q.shape[1])
-    frac = (s - k.to(s.dtype))[:, None]
-    idx = k[:, None, None].expand(-1, 1, q.shape[2])
-    lo = knots.gather(1, idx)[:, 0]
-    hi = knots.gather(1, idx + 1)[:, 0]
-    return lo + frac * (hi - lo), (hi - lo) / dt
 
 
 def catch_terms(

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -11,38 +13,64 @@ import numpy as np
 import torch
 
 from bandprec import Trajectory
-from bandprec.train import CheckpointError, load_checkpoint, save_atomic
+from bandprec.errors import CheckpointError
+from bandprec.rundir import FORMAT, RunDir, load_checkpoint, load_run, load_weights, save_atomic
 
-from .refinement import METHODS, Method
+from .ball import GRAVITY
+from .refinement import METHODS, Method, _threads_for
 from .refinement import refine as refine_plans
 from .scene import SceneConfig
 from .task import Catching
 
-__all__ = ["SHIPPED_MODEL", "Catcher", "Plan", "export"]
+__all__ = ["CATCH_TOLERANCE", "SHIPPED_MODEL", "Catcher", "Plan", "export"]
 
 #: The model shipped inside the package (trained with the default schedule).
 SHIPPED_MODEL = "model/catcher.pt"
 #: A throw is served only if the networks' inputs lie within this many standard
 #: deviations of the training distribution's.
 MAX_Z_SCORE = 4.0
+#: A plan is ok (expected to catch) only if it puts the ball's centre within this distance of
+#: the bat's seat f(q) at the catch (m): about the shipped model's mean catch error on its test grid
+#: without refinement (20.8 mm); in MuJoCo hardly a plan more than 15 mm off is caught (docs/catching.md).
+CATCH_TOLERANCE = 0.020
 
 
 @dataclass
 class Plan:
-    """Planned catches for N throws (world frame, SI units)."""
+    """Planned catches for N throws (world frame, SI units).
+
+    ``served``: the model could plan the throw: its ball crosses z = 0 going down (eq. 25) and the
+    networks' inputs lie within :data:`MAX_Z_SCORE` standard deviations of the training
+    distribution's. Where it is false, q rests at q_start and t_catch, p_catch, v_catch are 0.
+    ``ok``: the plan is expected to catch: served, and its own bat–ball distance at the catch
+    ``catch_error`` = ‖f(q(t_catch)) − p_catch‖ (that of the refined plan, with a refinement) is at
+    most ``tolerance``. A served plan that is not ok (with our refinement: a catch point the arm
+    cannot reach) still holds its trajectory, to look at, not to execute. ``reason`` says why a
+    throw is not ok ("" where it is).
+    """
 
     q: np.ndarray  #: [N, T, D] joint trajectory, knots 1..T (knot t at t·Δt after t = 0)
     q_start: np.ndarray  #: [D] the learned start configuration, at rest
-    t_catch: np.ndarray  #: [N] catch time, s after t = 0 (0 where not ok)
+    t_catch: np.ndarray  #: [N] catch time, s after t = 0 (0 where not served)
     p_catch: np.ndarray  #: [N, 3] ball position at t_catch
     v_catch: np.ndarray  #: [N, 3] ball velocity at t_catch
-    ok: np.ndarray  #: [N] bool: false for throws the model cannot serve (their q rests at q_start)
+    ok: np.ndarray  #: [N] bool: served and within the tolerance: the plan is expected to catch
     p0: np.ndarray  #: [N, 3] the throws as given: initial ball position at t = 0
     v0: np.ndarray  #: [N, 3] initial ball velocity at t = 0
     dt: float = 0.008
     scene: SceneConfig = SceneConfig()  #: the geometry the model was trained for (mount, bat, ball)
     #: [N] bool with our refinement: whether its solve converged (where not, q is the network's plan)
     refined: np.ndarray | None = None
+    served: np.ndarray | None = None  #: [N] bool: q is the model's plan (None: as ``ok``)
+    catch_error: np.ndarray | None = None  #: [N] m: ‖f(q(t_catch)) − p_catch‖ of the plan (NaN where not served)
+    reason: np.ndarray | None = None  #: [N] str: why the throw is not ok ("" where it is)
+    tolerance: float = CATCH_TOLERANCE  #: m: the largest catch_error of an ok plan
+
+    def __post_init__(self) -> None:
+        if self.served is None:
+            self.served = np.asarray(self.ok, dtype=bool).copy()
+        if self.reason is None:
+            self.reason = np.where(self.ok, "", "not ok")
 
     def trajectory(self) -> Trajectory:
         """The plan as a :class:`bandprec.Trajectory` (q, q_start per throw, t_catch and p_catch in ``extras``)."""
@@ -62,7 +90,10 @@ class Catcher:
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None = None) -> Catcher:
         """Load an exported model (see :func:`export`) or a run directory (its ``config.json`` and final
-        model, else its last checkpoint); no path: the model shipped with the package."""
+        model, else its last checkpoint); no path: the model shipped with the package.
+
+        The task options are checked (bounded) before the model is built, and the weights' shapes
+        against that model before they are loaded; a model of another task is refused by name."""
         if path is None:
             ref = resources.files("bandprec_catching").joinpath(SHIPPED_MODEL)
             if not ref.is_file():
@@ -70,64 +101,130 @@ class Catcher:
             path = Path(str(ref))
         path = Path(path)
         if path.is_dir():
-            from bandprec.train import load_run
 
-            _config, task, model = load_run(path)
+            name = _run_task(path)
+            if name is not None and name != "catching":
+                raise CheckpointError(f"{path} is a run of task {name!r}, not a catching model")
+            config, task, model = load_run(path)
+            if not isinstance(task, Catching):
+                raise CheckpointError(f"{path} is a run of task {config.task!r}, not a catching model")
             return cls(task, model)
         data = load_checkpoint(path)
-        task = Catching(**data.get("task_options", {}))
-        model = task.build_model()
+        name = data.get("task", "catching")
+        if name != "catching":
+            raise CheckpointError(f"{path} is a model of task {name!r}, not a catching model")
+        options = data.get("task_options", {})
+        if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
+            raise CheckpointError(f"{path} holds no valid task options (not a mapping of names)")
         try:
-            model.load_state_dict(data["model"])
-        except (KeyError, RuntimeError) as exc:
-            raise CheckpointError(f"{path} is not a catching model: {str(exc).splitlines()[0]}") from None
+            task = Catching(**options)
+        except ValueError as exc:
+            raise CheckpointError(f"{path} holds invalid task options: {exc}") from None
+        model = task.build_model()
+        load_weights(model, data.get("model"), path, "the catching model of its task options")
         return cls(task, model)
 
     @torch.no_grad()
     def plan(
-        self, p0: np.ndarray, v0: np.ndarray, refine: bool | Method = True, iterations: int = 1
+        self, p0: np.ndarray, v0: np.ndarray, refine: bool | Method = True, iterations: int = 1,
+        tolerance: float = CATCH_TOLERANCE,
     ) -> Plan:
         """Plan catches for ``[N, 3]`` initial ball positions and velocities (at t = 0).
 
         ``refine``: the a-posteriori refinement (:mod:`bandprec_catching.refinement`): ``True``
         (ours, ``"kinematic"``), ``False`` (``"none"``), ``"network"`` (the paper's, ``iterations``
-        passes) or ``"both"``.
+        passes) or ``"both"``. ``tolerance`` (m): the largest bat–ball distance at the catch of a
+        plan that is ``ok`` (:class:`Plan`). Only the served throws are planned.
         """
         method = ("kinematic" if refine else "none") if isinstance(refine, bool) else refine
         if method not in METHODS:
             raise ValueError(f"refine must be true, false or one of {METHODS}, got {refine!r}")
+        if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not tolerance >= 0:
+            raise ValueError(f"tolerance must be a non-negative number of metres, got {tolerance!r}")
         p0 = np.atleast_2d(np.asarray(p0, dtype=np.float64))
         v0 = np.atleast_2d(np.asarray(v0, dtype=np.float64))
         if p0.ndim != 2 or p0.shape[1] != 3 or p0.shape != v0.shape or len(p0) == 0:
             raise ValueError(f"p0 and v0 must both be [N, 3] arrays with N ≥ 1, got {p0.shape} and {v0.shape}")
-        if not (np.isfinite(p0).all() and np.isfinite(v0).all()):
-            raise ValueError("p0 and v0 must be finite")
+        bad = np.flatnonzero(~(np.isfinite(p0).all(axis=1) & np.isfinite(v0).all(axis=1)))
+        if len(bad):
+            raise ValueError(f"p0 and v0 must be finite; throw(s) {bad[:10].tolist()} hold NaN or infinity")
         throws = torch.from_numpy(np.concatenate([p0, v0], axis=1))
-        traj = refine_plans(self.task, self.model, throws, method, iterations)
-        ok = traj.extras["ok"] & (traj.extras["input_z"] <= MAX_Z_SCORE)
-        rest = traj.q_start[:, None, :].expand_as(traj.q)
-        q = torch.where(ok[:, None, None], traj.q, rest)
-        zero = torch.zeros_like(traj.extras["t_catch"])
+        with _threads_for(len(throws)):
+            timing = self.model.timing(throws)
+        # within 4σ all of the catch-time network's inputs, and so t_catch, are finite (NaN fails the test)
+        served = (timing["ok"] & (timing["input_z"] <= MAX_Z_SCORE)).numpy()
+        n, q_start = len(p0), self.model.q0.detach().numpy().copy()
+        refined = None
+        if served.all():  # the common case, without copies
+            traj = refine_plans(self.task, self.model, throws, method, iterations, timing)
+            x = traj.extras
+            q, t_catch, p_catch, v_catch = traj.q.numpy(), x["t_catch"].numpy(), x["p_catch"].numpy(), x["v_catch"].numpy()
+            error = x["catch_error"].numpy()
+            refined = x["refined"].numpy() if "refined" in x else None
+        else:
+            q = np.broadcast_to(q_start, (n, self.task.knots, len(q_start))).copy()
+            t_catch, p_catch, v_catch, error = np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3)), np.full(n, np.nan)
+            refined = np.zeros(n, dtype=bool) if method in ("kinematic", "both") else None
+            if served.any():
+                index = torch.from_numpy(served)
+                traj = refine_plans(
+                    self.task, self.model, throws[index], method, iterations, {k: v[index] for k, v in timing.items()}
+                )
+                x = traj.extras
+                q[served], t_catch[served] = traj.q.numpy(), x["t_catch"].numpy()
+                p_catch[served], v_catch[served] = x["p_catch"].numpy(), x["v_catch"].numpy()
+                error[served] = x["catch_error"].numpy()
+                if refined is not None:
+                    refined[served] = x["refined"].numpy()
+        with np.errstate(invalid="ignore"):
+            ok = served & (error <= tolerance)
         return Plan(
-            q=q.numpy().copy(),
-            q_start=traj.q_start[0].numpy().copy(),
-            t_catch=torch.where(ok, traj.extras["t_catch"], zero).numpy().copy(),
-            p_catch=torch.where(ok[:, None], traj.extras["p_catch"], 0.0).numpy().copy(),
-            v_catch=torch.where(ok[:, None], traj.extras["v_catch"], 0.0).numpy().copy(),
-            ok=ok.numpy().copy(),
-            p0=p0.copy(),
-            v0=v0.copy(),
-            dt=self.task.dt,
-            scene=self.task.scene,
-            refined=traj.extras["refined"].numpy() & ok.numpy() if "refined" in traj.extras else None,
+            q=q, q_start=q_start, t_catch=t_catch, p_catch=p_catch, v_catch=v_catch, ok=ok, p0=p0.copy(), v0=v0.copy(),
+            dt=self.task.dt, scene=self.task.scene, refined=refined, served=served, catch_error=error,
+            reason=_reasons(ok, p0, v0, timing, error, refined, float(tolerance)), tolerance=float(tolerance),
         )
+
+
+def _reasons(
+    ok: np.ndarray, p0: np.ndarray, v0: np.ndarray, timing: Mapping[str, torch.Tensor], error: np.ndarray,
+    refined: np.ndarray | None, tolerance: float,
+) -> np.ndarray:
+    """Per throw, why it is not ok ("" where it is): the first of the planner's checks it fails."""
+    reason = [""] * len(ok)
+    z, crosses, t_catch = timing["input_z"].numpy(), timing["ok"].numpy(), timing["t_catch"].numpy()
+    for i in np.flatnonzero(~ok):
+        with np.errstate(over="ignore", invalid="ignore"):  # absurd but finite throws (issue 15, item 7)
+            overflow = not (np.isfinite(v0[i, 2] ** 2 - 2.0 * GRAVITY[2] * p0[i, 2]) and np.isfinite(z[i])
+                            and np.isfinite(t_catch[i]))
+        if overflow:
+            reason[i] = "its numbers overflow float64 arithmetic (far outside the training distribution)"
+        elif not crosses[i]:
+            reason[i] = "the ball never crosses z = 0 going down (eq. 25)"
+        elif not z[i] <= MAX_Z_SCORE:
+            reason[i] = (f"far outside the training distribution: an input of the catch-time network lies {z[i]:.3g} "
+                         f"standard deviations from the training mean (at most {MAX_Z_SCORE:g})")
+        else:
+            reason[i] = (f"the bat–ball distance at the catch is {1e3 * error[i]:.1f} mm, more than the tolerance "
+                         f"of {1e3 * tolerance:g} mm")
+            if refined is not None and not refined[i]:
+                reason[i] += "; our refinement did not converge (the arm cannot reach the catch point with that bat axis)"
+    return np.array(reason, dtype=str)
+
+
+def _run_task(run_dir: Path) -> str | None:
+    """The task named in a run directory's ``config.json`` (None if unreadable: ``load_run`` says why)."""
+    try:
+        name = json.loads(RunDir(run_dir).config.read_text()).get("task")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return name if isinstance(name, str) else None
 
 
 def export(run_dir: str | os.PathLike[str], path: str | os.PathLike[str]) -> None:
     """Write a run's final model as a planner file (``task_options`` + weights), atomically."""
-    from bandprec.train import load_run
-
     config, _task, model = load_run(run_dir)
+    if config.task != "catching":
+        raise CheckpointError(f"{run_dir} is a run of task {config.task!r}, not catching: the planner needs a catching model")
     save_atomic(
-        {"format": 1, "task": "catching", "task_options": config.task_options, "model": model.state_dict()}, Path(path)
+        {"format": FORMAT, "task": "catching", "task_options": config.task_options, "model": model.state_dict()}, Path(path)
     )

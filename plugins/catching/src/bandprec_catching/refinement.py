@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Literal
 
@@ -23,12 +24,12 @@ from torch import nn
 
 from bandprec import Trajectory
 
-from .loss import at_time
+from .interpolation import at_time, joint_path
 
 if TYPE_CHECKING:
     from .task import Catching
 
-__all__ = ["METHODS", "Method", "kinematic_correction", "network_passes", "network_refinement", "refine"]
+__all__ = ["METHODS", "Method", "catch_distance", "kinematic_correction", "network_passes", "network_refinement", "refine"]
 
 Method = Literal["none", "network", "kinematic", "both"]
 METHODS: tuple[str, ...] = ("none", "network", "kinematic", "both")
@@ -64,9 +65,12 @@ def network_passes(
         yield traj
 
 
-def network_refinement(task: Catching, model: nn.Module, throws: torch.Tensor, iterations: int = 1) -> Trajectory:
-    """The paper's refinement (Sec. 5.5), ``iterations`` passes (:func:`network_passes`)."""
-    traj = model(throws)
+def network_refinement(
+    task: Catching, model: nn.Module, throws: torch.Tensor, iterations: int = 1, timing: dict[str, torch.Tensor] | None = None
+) -> Trajectory:
+    """The paper's refinement (Sec. 5.5), ``iterations`` passes (:func:`network_passes`); ``timing``:
+    the model's :meth:`~bandprec_catching.networks.CatchingModel.timing` of ``throws``, if computed already."""
+    traj = model(throws, timing=timing)
     for refined in network_passes(task, model, throws, iterations, traj):
         traj = refined
     return traj
@@ -91,10 +95,11 @@ def _catch_steps(
     damped minimum-norm steps on 5 constraints, the position and x·R_z = y·R_z = 0 for the bat's
     x and y axes at qc (their linearisation: rotations about y and −x), until every residual is
     below ``tolerance`` (m, rad) or after ``iterations`` steps. No step moves a joint by more than
-    :data:`MAX_STEP`. Returns Δ and whether each throw converged."""
+    :data:`MAX_STEP`. Returns Δ, whether each throw converged, and the position residuals ‖f − target‖
+    at qc and at qc + Δ (m)."""
     batch, dof = qc.shape
     if batch == 0:
-        return np.zeros_like(qc), np.ones(0, dtype=bool)
+        return np.zeros_like(qc), np.ones(0, dtype=bool), np.zeros(0), np.zeros(0)
     jac = np.empty((batch, 6, dof))
     position, rotation = np.empty((batch, 3)), np.empty((batch, 3, 3))
     a, b = np.empty((batch, 5, dof)), np.empty((batch, 5))
@@ -114,6 +119,8 @@ def _catch_steps(
             linearise(qc + delta)
         b[:, :3] = target - position
         b[:, 3:] = -(plane @ rotation[:, :, 2:])[:, :, 0]
+        if not k:
+            first = np.linalg.norm(b[:, :3], axis=1)
         if k == iterations or np.abs(b).max() < tolerance:
             break
         a[:, :3] = jac[:, :3]
@@ -121,7 +128,7 @@ def _catch_steps(
         at = a.transpose(0, 2, 1)
         step = (at @ np.linalg.solve(a @ at + damping * np.eye(5), b[:, :, None]))[:, :, 0]
         delta += step * np.minimum(1.0, MAX_STEP / np.abs(step).max(axis=1, initial=1e-300))[:, None]
-    return delta, np.abs(b).max(axis=1) < tolerance
+    return delta, np.abs(b).max(axis=1) < tolerance, first, np.linalg.norm(b[:, :3], axis=1)
 
 
 def kinematic_correction(
@@ -129,9 +136,10 @@ def kinematic_correction(
 ) -> Trajectory:
     """Our refinement (module docstring): f(q(t_catch)) = p_catch to ``tolerance`` (m, in at most
     ``iterations`` Gauss–Newton steps), with the bat axis at the catch and the start unchanged.
-    Returns a new trajectory with the extras and ``extras["refined"]`` ``[B]`` (bool): where the
-    solve did not converge (a catch point the arm cannot reach with that bat axis), the plan
-    is the network's, unchanged.
+    Returns a new trajectory with the extras, ``extras["refined"]`` ``[B]`` (bool): where the
+    solve did not converge (a catch point the arm cannot reach with that bat axis, or a catch
+    before the first knot), the plan is the network's, unchanged; and ``extras["catch_error"]``
+    ``[B]``: the returned plan's ‖f(q(t_catch)) − p_catch‖ (m), from the solve's own residuals.
 
     On the UR10 the 5 constraints fix the step of the first five joints; the sixth, which
     spins the bat about its axis, stays put. Joint ranges are not enforced.
@@ -142,37 +150,59 @@ def kinematic_correction(
     start = trajectory.q_start.detach().to(torch.float64).numpy()
     qc, last = _catch_configuration(qn, start, trajectory.extras["t_catch"].detach().numpy(), task.dt)
     target = trajectory.extras["p_catch"].detach().numpy()
-    delta, converged = _catch_steps(robot.model, robot.data, task.frame, qc, target, iterations, tolerance, damping)
+    delta, converged, before, after = _catch_steps(
+        robot.model, robot.data, task.frame, qc, target, iterations, tolerance, damping
+    )
+    converged &= last >= 1  # the ramp cannot move a catch before knot 1 (its other end is the fixed start)
     delta[~converged] = 0.0
     knots = np.arange(1, q.shape[1] + 1, dtype=np.float64)
     ramp = _ramp(knots[None, :] / np.maximum(last, 1)[:, None])[:, :, None]  # [B, T, 1]: 1 from the knot before the catch
-    extras = {**trajectory.extras, "refined": torch.from_numpy(converged)}
+    # the ramp is 1 at both knots around t_catch, so q(t_catch) = qc + Δ: the solve's last residual is the plan's error
+    error = np.where(converged, after, before)
+    extras = {**trajectory.extras, "refined": torch.from_numpy(converged), "catch_error": torch.from_numpy(error)}
     return Trajectory(q + torch.from_numpy(ramp * delta[:, None]), trajectory.q_start, extras)
 
 
 def _catch_configuration(q: np.ndarray, start: np.ndarray, t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """q(t) (eq. 4) and the knot k ≤ t/Δt before it, in NumPy (``loss.at_time`` is the
-    differentiable version; the tests check that they agree)."""
-    s = np.clip(t / dt, 0.0, q.shape[1])
-    k = np.minimum(np.floor(s).astype(np.int64), q.shape[1])
-    knots = np.concatenate([start[:, None], q, q[:, -1:]], axis=1)  # knots 0..T+1
-    rows = np.arange(len(q))
-    lo, hi = knots[rows, k], knots[rows, k + 1]
-    return lo + (s - k)[:, None] * (hi - lo), k
+    """q(t) (eq. 4, :func:`~bandprec_catching.interpolation.joint_path`) and the knot k ≤ t/Δt before it,
+    in NumPy (``at_time`` is the differentiable version; the tests check that they agree)."""
+    k = np.floor(np.clip(t / dt, 0.0, q.shape[1])).astype(np.int64)
+    return joint_path(q, start, dt, t[:, None])[:, 0], k
+
+
+def catch_distance(task: Catching, trajectory: Trajectory) -> np.ndarray:
+    """‖f(q(t_catch)) − p_catch‖ per throw (m) with Pinocchio: the cheap twin of ``evaluation.catch_error``
+    (q(t) of eq. 4 by :func:`~bandprec_catching.interpolation.joint_path`, then a few µs per throw)."""
+    model, data = task.robot.model, task.robot.data
+    q = trajectory.q.detach().to(torch.float64).numpy()
+    start = trajectory.q_start.detach().to(torch.float64).numpy()
+    start = start if start.ndim == 2 else start[:, 1]
+    t = trajectory.extras["t_catch"].detach().to(torch.float64).numpy()
+    target = trajectory.extras["p_catch"].detach().numpy()
+    out = np.empty(len(q))
+    for i, qc in enumerate(joint_path(q, start, task.dt, t[:, None])[:, 0]):
+        pin.forwardKinematics(model, data, qc)
+        out[i] = math.dist(pin.updateFramePlacement(model, data, task.frame).translation, target[i])
+    return out
 
 
 def refine(
-    task: Catching, model: nn.Module, throws: torch.Tensor, method: Method = "kinematic", iterations: int = 1
+    task: Catching, model: nn.Module, throws: torch.Tensor, method: Method = "kinematic", iterations: int = 1,
+    timing: dict[str, torch.Tensor] | None = None,
 ) -> Trajectory:
     """The planned trajectories for ``throws`` ``[B, 6]``, refined by ``method`` (module docstring);
-    ``iterations``: passes of the network refinement (``"network"``, ``"both"``)."""
+    ``iterations``: passes of the network refinement (``"network"``, ``"both"``); ``timing``: the
+    model's ``timing(throws)``, if computed already. ``extras["catch_error"]`` ``[B]`` holds each
+    plan's ‖f(q(t_catch)) − p_catch‖ (m)."""
     if method not in METHODS:
         raise ValueError(f"refinement method must be one of {METHODS}, got {method!r}")
     with _threads_for(len(throws)), torch.no_grad():
         if method in ("network", "both") and iterations > 0:
-            traj = network_refinement(task, model, throws, iterations)
+            traj = network_refinement(task, model, throws, iterations, timing)
         else:
-            traj = model(throws)
+            traj = model(throws, timing=timing)
         if method in ("kinematic", "both"):
             traj = kinematic_correction(task, traj)
+        else:
+            traj.extras["catch_error"] = torch.from_numpy(catch_distance(task, traj))
     return traj

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import dataclasses
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -12,14 +12,14 @@ from torch import nn
 
 import bandprec
 from bandprec import Kinematics, Task, Trajectory
-from bandprec.tasks import PAPER_DYNAMICS_WEIGHTS
+from bandprec.tasks import PAPER_DYNAMICS_WEIGHTS, Option
 
 from . import loss
 from .ball import sample_throws
 from .networks import CatchingModel
 from .scene import BALL_FRAME, SceneConfig, robot
 
-__all__ = ["CURVATURE", "START", "Catching"]
+__all__ = ["CURVATURE", "MAX_KNOTS", "START", "Catching"]
 
 #: The loss terms whose curvature the layer's H holds (``task_curvature``), and the names of their twins.
 CURVATURE = {"position": "position_curvature", "velocity": "velocity_curvature", "rotation": "rotation_curvature"}
@@ -29,11 +29,35 @@ CURVATURE = {"position": "position_curvature", "velocity": "velocity_curvature",
 START = (-0.234, -0.487, 1.623, 1.092, -1.425, 0.0)
 
 
+#: The longest trajectory a config may ask for (16 s at 125 Hz): bounds the trajectory network's last layer.
+MAX_KNOTS = 2000
+#: The most states the test grid may have.
+MAX_TEST_STATES = 1_000_000
+
+
+def _increasing(value: list[float]) -> str | None:
+    """A range's problem: its ends out of order."""
+    return None if value[0] < value[1] else f"must be increasing (low < high), got {list(value)}"
+
+
+def _grid_size(value: list[int]) -> str | None:
+    """The test grid's problem: too many states."""
+    n = math.prod(value)
+    return None if n <= MAX_TEST_STATES else f"has {n} states, more than {MAX_TEST_STATES}"
+
+
+_NUMBER = Option(float)
+_WEIGHT = Option(float, low=0.0)
+#: SceneConfig's fields as options: the mount position, the bat offset, the positive radii and mass.
+_SCENE = {
+    "base_position": Option(list, length=3, item=_NUMBER),
+    "bat_offset": _NUMBER,
+    **{name: Option(float, above=0.0) for name in ("r_major", "r_minor", "r_ball", "ball_mass")},
+}
+
+
 def _scene_config(options: Mapping[str, Any]) -> SceneConfig:
-    fields = {f.name for f in dataclasses.fields(SceneConfig)}
-    unknown = sorted(set(options) - fields)
-    if unknown:
-        raise ValueError(f"unknown scene option(s) {unknown}; expected some of {sorted(fields)}")
+    """The scene of the ``scene`` option (its keys are checked by the schema)."""
     return SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in options.items()})
 
 
@@ -68,6 +92,30 @@ class Catching(Task):
         # layer's H (curvature only: the gradient stays the torch loss's); false: H of the dynamics alone
         "task_curvature": True,
     }
+    options_schema: Mapping[str, Option] = {
+        "knots": Option(int, low=1, high=MAX_KNOTS),
+        "velocity_factor": Option(float, low=0.0, high=1.0),
+        # every task term needs a weight; the dynamics weights may be overridden (velocity and balance are blended)
+        "weights": Option(dict, fields={
+            **{k: _WEIGHT for k in ("position", "rotation", "shoulder_lift", "mount_clearance")},
+            **{k: _WEIGHT for k in PAPER_DYNAMICS_WEIGHTS},
+        }, optional=tuple(PAPER_DYNAMICS_WEIGHTS)),
+        "blend_max": Option(float, above=0.0),
+        "blend_step": Option(float, low=0.0),
+        "blend_threshold": Option(float, low=0.0),
+        "balance_fraction": Option(float, low=0.0, high=1.0),
+        "shoulder_lift_range": Option(list, length=2, item=_NUMBER, check=_increasing),
+        "mount_clearance": Option(dict, fields={
+            "radius": Option(float, low=0.0), "height": _NUMBER, "frames": Option(list, item=Option(str)),
+        }),
+        "fixed_catch_time": Option(bool),
+        "learn_start": Option(bool),
+        "start_lr_scale": Option(float, low=0.0),
+        "test_grid": Option(list, length=6, item=Option(int, low=1), check=_grid_size),
+        "sample_margin": Option(float, low=0.0, high=0.5),
+        "scene": Option(dict, fields=_SCENE, optional=True),
+        "task_curvature": Option(bool),
+    }
     # The paper's recipe (Sec. 5.4: plain SGD at 5e-4, × 0.9 every 100 steps, 8000 steps) trains with the
     # layer's default step control, but its learning rate has decayed to 7e-5 by step 2000, before the velocity
     # and balance terms are blended in (docs/catching.md; configs/catching_paper.json is that recipe). The default
@@ -85,9 +133,10 @@ class Catching(Task):
         self.kinematics = Kinematics(self._robot)
         self.frame = self.kinematics.frame_id(BALL_FRAME)
         self.knots = int(self.options["knots"])
-        scale = self.options["start_lr_scale"]
-        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale >= 0:
-            raise ValueError(f"start_lr_scale must be a non-negative number, got {scale!r}")
+        try:
+            self.clearance_frames = [self.kinematics.frame_id(f) for f in self.options["mount_clearance"]["frames"]]
+        except ValueError as exc:
+            raise ValueError(f"task Catching: mount_clearance.frames: {exc}") from None
         self.blend = 0.0
 
     @property
@@ -126,7 +175,7 @@ class Catching(Task):
         terms["shoulder_lift"] = loss.shoulder_lift(q_out, float(low), float(high))
         clear = self.options["mount_clearance"]
         terms["mount_clearance"] = loss.mount_clearance(
-            self.kinematics, [self.kinematics.frame_id(f) for f in clear["frames"]], q_out,
+            self.kinematics, self.clearance_frames, q_out,
             self.scene.base_position, float(clear["radius"]), float(clear["height"]),
         )
         return terms

@@ -19,8 +19,14 @@ from torch import nn
 
 import bandprec
 from bandprec import Kinematics, Task, Trajectory
+from bandprec.tasks import Option
 
-__all__ = ["ARMS", "Arm", "Reaching", "ReachingNet"]
+__all__ = ["ARMS", "MAX_HIDDEN", "MAX_KNOTS", "Arm", "Reaching", "ReachingNet"]
+
+#: Bounds of the network's size (its last layer is hidden × knots·D): 16 s at 125 Hz, 2048 units.
+MAX_KNOTS, MAX_HIDDEN = 2000, 2048
+#: The activations of the option ``activation``.
+ACTIVATIONS: dict[str, type[nn.Module]] = {"silu": nn.SiLU, "tanh": nn.Tanh, "leaky_relu": nn.LeakyReLU}
 
 #: A start pose with the tool pointing down, in front of the robot.
 START = (0.0, -1.2, 1.6, -1.97, -1.57, 0.0)
@@ -107,6 +113,21 @@ class Reaching(Task):
         # the test grid's faces and corners (98 of its 125 targets) lie inside the training distribution
         "sample_margin": 0.1,
     }
+    options_schema = {
+        "knots": Option(int, low=1, high=MAX_KNOTS),
+        "reach_time": Option(float, above=0.0, none=True),
+        "orientation": Option(bool),
+        "hidden": Option(int, low=1, high=MAX_HIDDEN),
+        "activation": Option(str, choices=tuple(ACTIVATIONS)),
+        "position_weight": Option(float, low=0.0),
+        "dynamics_weights": Option(dict, fields=dict.fromkeys(bandprec.tasks.PAPER_DYNAMICS_WEIGHTS, Option(float, low=0.0))),
+        "orientation_weight": Option(float, low=0.0),
+        "robot": Option(str, choices=tuple(sorted(ARMS))),
+        "frame": Option(str, none=True),
+        "task_curvature": Option(bool),
+        "test_grid": Option(int, low=1, high=100),
+        "sample_margin": Option(float, low=0.0, high=0.5),
+    }
     # Plain SGD on the preconditioned gradient with the layer's default step control (no damping) and the
     # position term's curvature in H; a cosine decay to 0 settles the last millimetres. (lr 1e-2 is unstable
     # with this network: docs/benchmarks.md.)
@@ -114,8 +135,6 @@ class Reaching(Task):
 
     def __init__(self, **options: object) -> None:
         super().__init__(**options)
-        if self.options["robot"] not in ARMS:
-            raise ValueError(f"robot must be one of {sorted(ARMS)}, got {self.options['robot']!r}")
         self.arm = ARMS[self.options["robot"]]
         self._robot = self.arm.robot()
         self.kinematics = Kinematics(self._robot)
@@ -129,8 +148,6 @@ class Reaching(Task):
         self.low = torch.tensor([b[0] for b in self.arm.box], dtype=torch.float64)
         self.high = torch.tensor([b[1] for b in self.arm.box], dtype=torch.float64)
         margin = float(self.options["sample_margin"])
-        if not 0.0 <= margin <= 0.5:
-            raise ValueError(f"sample_margin must be a fraction of the box size in [0, 0.5], got {margin!r}")
         self.sample_low = self.low - margin * (self.high - self.low)
         self.sample_high = self.high + margin * (self.high - self.low)
 
@@ -163,12 +180,9 @@ class Reaching(Task):
 
     def build_model(self) -> nn.Module:
         start = torch.tensor(self.arm.start, dtype=torch.float64)
-        activations = {"silu": nn.SiLU, "tanh": nn.Tanh, "leaky_relu": nn.LeakyReLU}
-        if self.options["activation"] not in activations:
-            raise ValueError(f"activation must be one of {sorted(activations)}, got {self.options['activation']!r}")
         return ReachingNet(
             self.knots, self.input_size, int(self.options["hidden"]), start, self.low, self.high,
-            activations[self.options["activation"]], reach_time=self.reach_knot * self.dt,
+            ACTIVATIONS[self.options["activation"]], reach_time=self.reach_knot * self.dt,
         )
 
     def loss_terms(self, inputs: torch.Tensor, trajectory: Trajectory, q_out: torch.Tensor) -> dict[str, torch.Tensor]:
