@@ -1,0 +1,52 @@
+"""The replay of a trained run: its first test-set trajectories with the task's own objects
+(``bandprec show RUN_DIR --html FILE``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+from .objects import SceneObject
+from .page import check_output_path, require_meshcat
+from .replay import Replay, replay_html, segment_starts
+
+__all__ = ["replay_run"]
+
+
+def replay_run(
+    run_dir: str | os.PathLike[str], path: str | os.PathLike[str], *, count: int = 5, gap: float = 0.5, **options: Any
+) -> Replay:
+    """Replay the first ``count`` test-set trajectories of a trained run (``bandprec show RUN_DIR --html FILE``).
+
+    The run's task and model are loaded as ``bandprec eval`` does; a task may add its own objects
+    with a method ``replay_objects(inputs, trajectory) -> list[list[SceneObject]]`` (one list per
+    trajectory, times from that trajectory's start). ``options`` go to :func:`replay_html`.
+    """
+    import torch
+
+    from ..rundir import load_run
+
+    out = check_output_path(path)
+    require_meshcat()
+    if count < 1:
+        raise ValueError(f"count must be ≥ 1, got {count}")
+    config, task, model = load_run(run_dir)
+    inputs = task.test_inputs()[:count]
+    with torch.no_grad():
+        traj = model(inputs)
+    q = traj.q.detach().numpy()
+    q_start = traj.q_start.detach().numpy()
+    start = q_start[:, -1] if q_start.ndim == 3 else q_start
+    extras: list[SceneObject] = []
+    hook = getattr(task, "replay_objects", None)
+    if hook is not None:
+        starts = segment_starts([q.shape[1] + 1] * len(q), task.dt, gap)
+        for n, (offset, objects) in enumerate(zip(starts, hook(inputs, traj))):
+            until = offset + q.shape[1] * task.dt + max(gap, task.dt)  # shown until the next trajectory starts
+            for obj in objects:
+                moved = obj.shifted(offset)
+                extras.append(dataclasses.replace(moved, name=f"{obj.name}_{n}", visible=moved.visible or (offset, until)))
+    options.setdefault("title", f"{config.task}: {len(q)} test-set trajectories of {Path(run_dir).name}")
+    return replay_html(task.robot, q, task.dt, out, start=start, extras=extras, gap=gap, **options)
