@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PLUGINS := $(wildcard plugins/*/pyproject.toml)
 
-.PHONY: all install test demo bench bench-step-control bench-crocoddyl results clean
+.PHONY: all install test fuzz demo bench bench-step-control bench-crocoddyl results clean
 
 all: test
 
@@ -14,14 +14,20 @@ $(STAMP): pyproject.toml $(PLUGINS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[dev]' $(foreach p,$(PLUGINS),-e $(dir $(p))) -e 'plugins/catching[sim]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,viz]' $(foreach p,$(PLUGINS),-e $(dir $(p))) -e 'plugins/catching[sim]'
 	touch $(STAMP)
 
 install: $(STAMP)
 
+# Every test; the fault-injection suites (tests/test_fuzz_*.py) with a few examples (hypothesis profile ci, ≈ 35 s).
 test: $(STAMP)
 	$(BIN)/python -m ruff check .
-	$(BIN)/python -m pytest -q
+	HYPOTHESIS_PROFILE=ci $(BIN)/python -m pytest -q
+
+# The fault-injection suites with ten times as many examples (profile fuzz, tests/conftest.py); ≈ 6 min on 2 cores.
+FUZZ := tests/test_fuzz_resume.py tests/test_fuzz_files.py tests/test_fuzz_values.py
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/python -m pytest -q $(FUZZ)
 
 # The main job: plan catches for 1000 sample throws with the shipped catching model.
 demo: $(STAMP)
