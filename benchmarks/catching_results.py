@@ -21,11 +21,11 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import sys  # noqa: E402
 
-from bandprec_catching import (
-    Catching,  # noqa: E402
-    evaluation,  # noqa: E402
-)
+from bandprec_catching import Catching, evaluation  # noqa: E402
 from bandprec_catching.planner import Catcher  # noqa: E402
+from bandprec_catching.task import START  # noqa: E402
+
+from bandprec.rundir import RunDir  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402
@@ -70,12 +70,16 @@ def evaluate(path: str, grid: list[int], brief: bool = False) -> tuple[dict[str,
     return metrics, dict(catcher.task.options), time.perf_counter() - t0
 
 
-def paper_loss(options: dict) -> str:
+def paper_loss(options: dict, metrics: dict[str, float]) -> str:
+    """The paper's test loss of the same set-up: its ablations (Sec. 5.5) or its model (a learned start).
+
+    Whether the start was learned is read from the model's q_0 (a model file may predate the option)."""
     if options.get("fixed_catch_time"):
         return PAPER_ABLATION_LOSS["fixed_catch_time"]
-    if not options.get("learn_start", True):
+    start = [metrics.get(f"start_q{j}") for j in range(len(START))]
+    if all(s is not None and abs(s - x) < 1e-9 for s, x in zip(start, START)):
         return PAPER_ABLATION_LOSS["learn_start"]
-    return ""
+    return PAPER["test_loss_mean"][0]
 
 
 def main() -> None:
@@ -91,11 +95,12 @@ def main() -> None:
         parser.error("--compare takes LABEL=PATH")
     metrics, options, elapsed = evaluate(args.run_dir, args.grid)
     throws = int(metrics["throws"])
-    config_path = Path(args.run_dir) / "config.json"
+    config_path = RunDir(args.run_dir).config
     config = json.loads(config_path.read_text()) if config_path.is_file() else {}
     rows = "\n".join(
         f"| {label} | " + " | ".join(f"{metrics[p + key]:.6g}" if p + key in metrics else "" for p, _ in PLANS)
-        + " | " + " / ".join(x for x in PAPER.get(key, ("",)) if x) + " |"
+        + " | " + (paper_loss(options, metrics) if key == "test_loss_mean" else " / ".join(x for x in PAPER.get(key, ("",)) if x))
+        + " |"
         for key, label in FIGURES.items()
     )
     passes = [k for k in (2, 3) if f"network{k}_catch_error_mean_mm" in metrics]
@@ -115,7 +120,7 @@ def main() -> None:
     ]
     for label, path, m, o in [("this model", args.run_dir, metrics, options)] + [x[:4] for x in others]:
         table.append(f"| {label} (`{path}`) | " + " | ".join(f"{m[k]:.4g}" if k in m else "" for k, _ in COMPARED)
-                     + f" | {paper_loss(o) or ('10.92' if label == 'this model' else '')} |")
+                     + f" | {paper_loss(o, m)} |")
     term_keys = [k for k in metrics if k.startswith("term_")]
     terms_table = [
         "| model | " + " | ".join(k[5:].replace("_", " ") for k in term_keys) + " | start configuration q_0 (rad) |",

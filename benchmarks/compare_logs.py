@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import argparse
 import csv
-from pathlib import Path
+
+from bandprec.rundir import RunDir
 
 
 def main() -> None:
@@ -18,7 +19,7 @@ def main() -> None:
     parser.add_argument("run_a")
     parser.add_argument("run_b")
     args = parser.parse_args()
-    a, b = (list(csv.DictReader((Path(r) / "log.csv").read_text().splitlines())) for r in (args.run_a, args.run_b))
+    a, b = (list(csv.DictReader(RunDir(r).log.read_text().splitlines())) for r in (args.run_a, args.run_b))
     keys = [k for k in a[0] if k in b[0] and k != "time" and not k.startswith(("w_", "x_"))]
     rows = list(zip(a, b))
     same = sum(all(ra[k] == rb[k] for k in keys) for ra, rb in rows)

@@ -10,17 +10,17 @@ blending state of its checkpoint. Nothing is updated.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from bandprec.train import build_layer, load_checkpoint, load_run
+from bandprec.rundir import RunDir, load_checkpoint, load_run
+from bandprec.train import build_layer
 
 
 def norms(run_dir: str, batches: int) -> tuple[float, np.ndarray]:
     config, task, model = load_run(run_dir)
-    task.load_state_dict(load_checkpoint(Path(run_dir) / "checkpoint.pt")["task"])
+    task.load_state_dict(load_checkpoint(RunDir(run_dir).checkpoint)["task"])
     config.workers = 0
     layer = build_layer(task, config)
     gen = torch.Generator().manual_seed(123)

@@ -68,6 +68,8 @@ def main() -> None:
             pin.computeRNEADerivatives(model, data, qs[i], vs[i], as_[i])
 
     layers = {w: bandprec.DynamicsLayer(robot, dt=dt, workers=w) for w in (0, 1)}
+    # the original op's backward, H⁻¹g with no step control, beside the default's trust-region step and its check
+    plain = {w: bandprec.DynamicsLayer(robot, dt=dt, workers=w, trust_region=None) for w in (0, 1)}
 
     def forward(layer):
         def run() -> None:
@@ -89,6 +91,8 @@ def main() -> None:
     for w, layer in layers.items():
         cases[f"forward (workers={w})"] = forward(layer)
         cases[f"forward+backward (workers={w})"] = forward_backward(layer)
+    for w, layer in plain.items():
+        cases[f"forward+backward, no step control (workers={w})"] = forward_backward(layer)
     for fn in cases.values():  # warm-up: starts the worker process, fills caches
         fn()
     results: dict[str, list[float]] = {k: [] for k in cases}
@@ -100,10 +104,10 @@ def main() -> None:
     print(f"UR10, B = {args.batch}, T = {args.knots}: {qs.shape[0]} states; {platform.processor() or platform.machine()}, "
           f"torch {torch.__version__}, pinocchio {pin.__version__}, {torch.get_num_threads()} torch threads, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
-    print(f"{'case':34s} {'median ms':>10s} {'× floor':>8s}")
+    print(f"{'case':50s} {'median ms':>10s} {'× floor':>8s}")
     for name, ms in med.items():
-        print(f"{name:34s} {ms:10.2f} {ms / med['floor']:8.2f}")
-    for layer in layers.values():
+        print(f"{name:50s} {ms:10.2f} {ms / med['floor']:8.2f}")
+    for layer in [*layers.values(), *plain.values()]:
         layer.close()
 
 

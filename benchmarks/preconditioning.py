@@ -26,11 +26,16 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from bandprec.train import resolve_config, train  # noqa: E402
+from bandprec import train as trainer  # noqa: E402
+from bandprec.config import resolve_config  # noqa: E402
+from bandprec.rundir import RunDir  # noqa: E402
+from bandprec.train import train  # noqa: E402
+
+BLOWUP_FACTOR = trainer.BLOWUP_FACTOR
 
 
 def read_log(run_dir: Path) -> dict[str, list[float]]:
-    with open(run_dir / "log.csv", newline="") as fh:
+    with open(RunDir(run_dir).log, newline="") as fh:
         rows = list(csv.DictReader(fh))
     return {k: [float(r[k]) for r in rows] for k in rows[0]} if rows else {}
 
@@ -62,6 +67,9 @@ def main() -> None:
             continue
         shutil.rmtree(run_dir, ignore_errors=True)
         config = resolve_config({"task": args.task, "steps": args.steps, "checkpoint_every": args.steps, **overrides})
+        # the plain-gradient runs spike by far more than the trainer's blow-up stop allows (BLOWUP_FACTOR) and
+        # partly recover: they run to the end with the stop off, so that their final losses can be compared
+        trainer.BLOWUP_FACTOR = math.inf if overrides.get("precondition") is False else BLOWUP_FACTOR
         try:
             result = train(config, run_dir, progress=False, tensorboard=False)
             metrics = result.task.evaluate(result.model, result.task.test_inputs())
@@ -96,16 +104,17 @@ def main() -> None:
     if args.replot:
         return
 
-    print("\n| run | final total loss | final position loss | test position error mean (mm) | limit violations |")
-    print("|---|---|---|---|---|")
+    print("\n| run | final total loss | peak total loss | final position loss | test position error mean (mm) | limit violations |")
+    print("|---|---|---|---|---|---|")
     for name, res in results.items():
         log, m = res["log"], res["metrics"]
         if res["status"] != "ok":
-            print(f"| {name} | {res['status']} | | | |")
+            print(f"| {name} | {res['status']} | | | | |")
             continue
         tail = lambda key, log=log: sum(log[key][-50:]) / len(log[key][-50:])  # noqa: E731
         viol = int(m.get("torque_limit_exceeded", math.nan) + m.get("velocity_limit_exceeded", math.nan))
-        print(f"| {name} | {tail('total'):.4g} | {tail('position'):.3g} | {m['position_error_mean_mm']:.1f} | {viol} |")
+        peak = max(log["total"])
+        print(f"| {name} | {tail('total'):.4g} | {peak:.3g} | {tail('position'):.3g} | {m['position_error_mean_mm']:.1f} | {viol} |")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 import bandprec
-from bandprec.train import load_run
+from bandprec.rundir import load_run
 
 
 def main() -> None:

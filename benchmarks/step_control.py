@@ -102,7 +102,8 @@ def main() -> None:
     if args.quick:
         cells = [(r, 150, 1e3) for r in ROBOTS]
     t0 = time.perf_counter()
-    rows, worst = [], {lr: [0.0, 0.0, 0.0, 0.0] for lr in LEARNING_RATES}  # peak, final: defaults; then λ = 0
+    # peak, final / f*: the defaults, then λ = 0; then final / the optimum of the run's own basin (defaults)
+    rows, worst = [], {lr: [0.0, 0.0, 0.0, 0.0, 0.0] for lr in LEARNING_RATES}
     solves = []
     for name, knots, alpha in cells:
         problem = Problem(name, knots, alpha)
@@ -112,17 +113,20 @@ def main() -> None:
         runs = {lr: (problem.sgd(lr), problem.sgd(lr, trust_region=None)) for lr in LEARNING_RATES}
         # the problem is not convex: f* is the best local optimum found, the solve from rest or from any
         # run's last trajectory (polished by the solve)
-        fstar = min([float(first.loss[0])] + [
-            float(problem.optimum(q).loss[0]) for pair in runs.values() for hist, q in pair if np.isfinite(hist[-1])
-        ])
+        polished = {
+            (lr, k): float(problem.optimum(q).loss[0])
+            for lr, pair in runs.items() for k, (hist, q) in enumerate(pair) if np.isfinite(hist[-1])
+        }
+        fstar = min([float(first.loss[0]), *polished.values()])
         line = [f"{name}", f"{knots}", f"{alpha:g}", f"{start:.4g}", f"{fstar:.4g}"]
         for lr in LEARNING_RATES:
             (ours, _), (old, _) = runs[lr]
             peak, final = np.nanmax(ours) / start, ours[-1] / fstar
             old_peak, old_final = np.nanmax(old) / start, old[-1] / fstar
-            for i, v in enumerate((peak, final, old_peak, old_final)):
+            own = ours[-1] / polished.get((lr, 0), np.nan)  # against the optimum the solve reaches from its last q
+            for i, v in enumerate((peak, final, old_peak, old_final, own)):
                 worst[lr][i] = max(worst[lr][i], v if np.isfinite(v) else np.inf)
-            line.append(f"{peak:.3g} / {final:.4g}")
+            line.append(f"{peak:.3g} / {final:.4g} / {own:.4g}")
         rows.append("| " + " | ".join(line) + " |")
         print(rows[-1], flush=True)
     elapsed = time.perf_counter() - t0
@@ -144,15 +148,17 @@ def main() -> None:
         "from the last trajectory of every run). "
         f"{platform.machine()}, {elapsed:.0f} s in all.",
         "",
-        "Worst cell per learning rate (peak of f over the run / its start; final f / f*):",
+        "Worst cell per learning rate (peak of f over the run / its start; final f / f*; and, for the defaults, final f "
+        "/ the optimum of the run's own basin, the solve started from the run's last trajectory):",
         "",
         f"| step control | {lr_head} |",
         "|---|" + "---|" * len(LEARNING_RATES),
-        "| the default trust region | " + " | ".join(f"{fmt(worst[lr][0])} / {fmt(worst[lr][1])}" for lr in LEARNING_RATES) + " |",
+        "| the default trust region | "
+        + " | ".join(f"{fmt(worst[lr][0])} / {fmt(worst[lr][1])} / {fmt(worst[lr][4])}" for lr in LEARNING_RATES) + " |",
         "| fixed damping λ = 0 (the original op) | "
         + " | ".join(f"{fmt(worst[lr][2])} / {fmt(worst[lr][3])}" for lr in LEARNING_RATES) + " |",
         "",
-        "Every cell with the defaults (peak / final):",
+        "Every cell with the defaults (peak / final over f* / final over its own basin's optimum):",
         "",
         f"| robot | T | α | f at the start | f* | {lr_head} |",
         "|---|---|---|---|---|" + "---|" * len(LEARNING_RATES),
