@@ -18,9 +18,14 @@ def add(subparsers: argparse._SubParsersAction) -> None:
         description="Plan a catch with a trained model and print a summary. Exit status: 0 if the plan is expected "
         "to catch, 3 if it is not (beyond --tolerance; its figures are printed), 1 if the throw cannot be served.",
     )
-    p.add_argument("--position", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"), help="ball position at t = 0 (m)")
     p.add_argument(
-        "--velocity", type=float, nargs=3, required=True, metavar=("VX", "VY", "VZ"), help="ball velocity at t = 0 (m/s)"
+        "--position", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
+        help="ball position at t = 0 (m), in the world frame of the catching scene: z up, the UR10's base at "
+        "(0.2, 0.3, -0.03) (docs/catching.md)",
+    )
+    p.add_argument(
+        "--velocity", type=float, nargs=3, required=True, metavar=("VX", "VY", "VZ"),
+        help="ball velocity at t = 0 (m/s), in the same frame",
     )
     p.add_argument("--model", help="model file or run directory (default: the shipped model)")
     _refine_arguments(p)

@@ -1,4 +1,4 @@
-"""``python -m bandprec_catching.demo``: plan catches for sample throws with the shipped model, print the figures.
+"""``python -m bandprec_catching.demo``: plan catches for sample throws with the shipped model, print the numbers.
 
 The throws are drawn from the training distribution (Sec. 5.4) with a fixed seed.
 """
@@ -40,7 +40,9 @@ def main(argv: list[str] | None = None) -> int:
         torque, velocity = bandprec.metrics.limit_ratios(catcher.task.robot, plan.dt, traj.q, traj.q_start)
         print(f"{label:34s} {err.mean():7.2f} {np.percentile(err, 95):7.2f} {err.max():7.2f}"
               f"   {int((torque > 1).sum()):7d}  {int((velocity > 1).sum()):7d}")
-    print(f"served throws: {int(plan.served.sum())} of {len(plan.ok)}")
+    print("(over τ*, over q̇*: plans that exceed a joint's torque or velocity limit anywhere)")
+    print(f"served throws: {int(plan.served.sum())} of {len(plan.ok)} (the ball comes down through the catch height, from "
+          "within the training distribution)")
     print(f"peak torque {100 * torque.max():.0f} %, peak velocity {100 * velocity.max():.0f} % of the limits")
     single = []
     for i in range(min(100, len(throws))):
