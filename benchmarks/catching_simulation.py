@@ -204,7 +204,7 @@ def main() -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     names = {"none": "no refinement", "network": "the paper's refinement", "kinematic": "our refinement"}
     for method, (p, result) in by_method.items():
-        binned(axes[0], catch_error(catcher.task, p.trajectory()).numpy() * 1e3, result, f"{names[method]} (e = {contact.restitution})")
+        binned(axes[0], catch_error(catcher.task.geometry, p.trajectory()).numpy() * 1e3, result, f"{names[method]} (e = {contact.restitution})")
     for e, result in sorted(by_e.items()):
         if e in (0.05, 0.1, 0.3):
             binned(axes[1], result.contact_offset * 1e3, result, f"restitution {e}")

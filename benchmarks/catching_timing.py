@@ -35,13 +35,13 @@ def main() -> None:
     parser.add_argument("--out", default="docs/results.md")
     args = parser.parse_args()
     catcher = Catcher.load(args.model)
-    task, model = catcher.task, catcher.model
+    geometry, model = catcher.task.geometry, catcher.model
     throws = sample_throws(1000, torch.Generator().manual_seed(3))
     p0, v0 = throws[:, :3].numpy(), throws[:, 3:].numpy()
     n = len(throws)
     rows = []
     for method, name in NAMES.items():
-        one = median_ms(lambda i, m=method: refine(task, model, throws[i % n : i % n + 1], m), args.repeats)
+        one = median_ms(lambda i, m=method: refine(geometry, model, throws[i % n : i % n + 1], m), args.repeats)
         plan = median_ms(
             lambda i, m=method: catcher.plan(p0[i % n : i % n + 1], v0[i % n : i % n + 1], refine=m), args.repeats
         )

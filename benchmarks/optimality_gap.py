@@ -69,8 +69,8 @@ def main() -> None:
     net_loss, opt_loss = solution.initial_loss, solution.loss
     gap = (net_loss - opt_loss) / opt_loss
     optimum = bandprec.Trajectory(torch.from_numpy(solution.q), plan.q_start.detach(), extras)
-    err_net = evaluation.catch_error(task, trajectory).numpy() * 1e3
-    err_opt = evaluation.catch_error(task, optimum).numpy() * 1e3
+    err_net = evaluation.catch_error(task.geometry, trajectory).numpy() * 1e3
+    err_opt = evaluation.catch_error(task.geometry, optimum).numpy() * 1e3
     tq_net, v_net = task.limit_ratios(trajectory)
     tq_opt, v_opt = task.limit_ratios(optimum)
     label = args.model or "the shipped model"

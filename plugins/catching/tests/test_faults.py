@@ -55,7 +55,7 @@ def test_ok_is_the_tolerance_on_the_plans_own_distance(shipped):
     p0, v0 = np.vstack([grid[:, :3], [UNREACHABLE[0]]]), np.vstack([grid[:, 3:], [UNREACHABLE[1]]])
     for method in METHODS:
         plan = shipped.plan(p0, v0, refine=method)
-        error = catch_error(shipped.task, plan.trajectory()).numpy()
+        error = catch_error(shipped.task.geometry, plan.trajectory()).numpy()
         np.testing.assert_allclose(plan.catch_error, error, rtol=0, atol=1e-9)  # the refined plan's, where refined
         np.testing.assert_array_equal(plan.ok, plan.served & (error <= CATCH_TOLERANCE))
         assert not plan.ok[-1] and all(("mm, more than" in r) == (not ok) for r, ok in zip(plan.reason, plan.ok))
@@ -219,8 +219,8 @@ def test_a_catch_before_the_first_knot_is_not_claimed_refined():
     with torch.no_grad():
         traj = task.build_model()(sample_throws(2, torch.Generator().manual_seed(1)))
     traj.extras["t_catch"] = torch.tensor([0.004, 0.04], dtype=torch.float64)  # before knot 1; at knot 5
-    fixed = kinematic_correction(task, traj)
+    fixed = kinematic_correction(task.geometry, traj)
     assert fixed.extras["refined"].tolist() == [False, True]
-    error = catch_error(task, fixed)
+    error = catch_error(task.geometry, fixed)
     torch.testing.assert_close(fixed.extras["catch_error"], error, rtol=0, atol=1e-12)
     assert error[1] < 1e-6 < error[0]

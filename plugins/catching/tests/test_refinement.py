@@ -10,13 +10,14 @@ from bandprec_catching import START, Catching, sample_throws
 from bandprec_catching.evaluation import catch_error
 from bandprec_catching.loss import at_time
 from bandprec_catching.planner import Catcher
-from bandprec_catching.refinement import _catch_configuration, kinematic_correction, network_refinement, refine
+from bandprec_catching.refinement import _catch_configuration, catch_distance, kinematic_correction, network_refinement, refine
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bandprec import Trajectory
 
 TASK = Catching(knots=60)
+GEOMETRY = TASK.geometry
 
 
 def _trajectory(seed: int, offset: np.ndarray, t_catch: float) -> Trajectory:
@@ -47,8 +48,8 @@ def _axis(q: np.ndarray) -> np.ndarray:
 )
 def test_kinematic_correction_puts_the_ball_centre_on_the_catch_point(seed, offset, t_catch):
     traj = _trajectory(seed, np.array(offset), t_catch)
-    fixed = kinematic_correction(TASK, traj)
-    assert catch_error(TASK, fixed).item() < 1e-6  # from up to 69 mm off
+    fixed = kinematic_correction(GEOMETRY, traj)
+    assert catch_error(GEOMETRY, fixed).item() < 1e-6  # from up to 69 mm off
     t = traj.extras["t_catch"]
     qc0, qd0 = at_time(traj.q, traj.q_start, t, TASK.dt)
     qc1, qd1 = at_time(fixed.q, fixed.q_start, t, TASK.dt)
@@ -69,25 +70,25 @@ def test_kinematic_correction_puts_the_ball_centre_on_the_catch_point(seed, offs
 def test_kinematic_correction_keeps_the_start_and_extras_and_does_not_touch_its_input():
     traj = _trajectory(3, np.array([0.02, -0.01, 0.015]), 0.3)
     before = traj.q.clone()
-    fixed = kinematic_correction(TASK, traj)
+    fixed = kinematic_correction(GEOMETRY, traj)
     torch.testing.assert_close(traj.q, before, rtol=0, atol=0)
     assert fixed.q_start is traj.q_start and fixed.extras.keys() == traj.extras.keys() | {"refined", "catch_error"}
-    torch.testing.assert_close(fixed.extras["catch_error"], catch_error(TASK, fixed), rtol=0, atol=1e-12)
+    torch.testing.assert_close(fixed.extras["catch_error"], catch_error(GEOMETRY, fixed), rtol=0, atol=1e-12)
     with torch.no_grad():  # an untrained model rests at START: the correction moves it onto the ball
         model = TASK.build_model()
         throws = sample_throws(5, torch.Generator().manual_seed(2))
         plain = model(throws)
-        assert (catch_error(TASK, plain) > 0.01).all()
-        assert (catch_error(TASK, refine(TASK, model, throws, "kinematic")) < 1e-6).all()
+        assert (catch_error(GEOMETRY, plain) > 0.01).all()
+        assert (catch_error(GEOMETRY, refine(GEOMETRY, model, throws, "kinematic")) < 1e-6).all()
         # the paper's refinement with zero output weights changes nothing: the network ignores its input
-        torch.testing.assert_close(network_refinement(TASK, model, throws, 2).q, plain.q)
+        torch.testing.assert_close(network_refinement(GEOMETRY, model, throws, 2).q, plain.q)
 
 
 def test_refine_and_plan_refuse_unknown_methods():
     model = TASK.build_model()
     throws = sample_throws(2, torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match="kinematic"):
-        refine(TASK, model, throws, "newton")
+        refine(GEOMETRY, model, throws, "newton")
     catcher = Catcher(TASK, model)
     with pytest.raises(ValueError, match="refine must be"):
         catcher.plan(throws[:, :3].numpy(), throws[:, 3:].numpy(), refine="newton")
@@ -95,7 +96,7 @@ def test_refine_and_plan_refuse_unknown_methods():
     np.testing.assert_array_equal(catcher.plan(throws[:, :3].numpy(), throws[:, 3:].numpy(), refine=True).q, plans["kinematic"].q)
     np.testing.assert_array_equal(catcher.plan(throws[:, :3].numpy(), throws[:, 3:].numpy(), refine=False).q, plans["none"].q)
     for m in ("kinematic", "both"):
-        assert (catch_error(TASK, plans[m].trajectory()) < 1e-6).all() and plans[m].refined.all()
+        assert (catch_error(GEOMETRY, plans[m].trajectory()) < 1e-6).all() and plans[m].refined.all()
     assert plans["none"].refined is None
 
 
@@ -116,8 +117,27 @@ def test_unreachable_catch_points_keep_the_network_plan():
     far = traj.extras["p_catch"] + torch.tensor([[3.0, 0.0, 0.0]], dtype=torch.float64)  # 3 m beyond the reach
     both = Trajectory(traj.q.expand(2, -1, -1), traj.q_start.expand(2, -1),
                       {"t_catch": traj.extras["t_catch"].expand(2), "p_catch": torch.cat([traj.extras["p_catch"] + 0.02, far])})
-    fixed = kinematic_correction(TASK, both)
+    fixed = kinematic_correction(GEOMETRY, both)
     assert fixed.extras["refined"].tolist() == [True, False]
-    torch.testing.assert_close(fixed.extras["catch_error"], catch_error(TASK, fixed), rtol=0, atol=1e-12)
+    torch.testing.assert_close(fixed.extras["catch_error"], catch_error(GEOMETRY, fixed), rtol=0, atol=1e-12)
     torch.testing.assert_close(fixed.q[1], both.q[1], rtol=0, atol=0)
-    assert catch_error(TASK, fixed)[0].item() < 1e-6
+    assert catch_error(GEOMETRY, fixed)[0].item() < 1e-6
+
+
+def test_the_refinements_take_the_task_or_its_geometry_alike():
+    """A task passes for its :class:`CatchGeometry` (the task's own objects, frozen)."""
+    geometry = TASK.geometry
+    assert (geometry.robot, geometry.kinematics, geometry.frame) == (TASK.robot, TASK.kinematics, TASK.frame)
+    assert (geometry.dt, geometry.knots, geometry.scene) == (TASK.dt, TASK.knots, TASK.scene)
+    with pytest.raises(AttributeError):
+        geometry.dt = 0.01
+    traj = _trajectory(5, np.array([0.01, 0.02, -0.01]), 0.25)
+    for fn in (kinematic_correction, catch_distance, catch_error):
+        a, b = fn(TASK, traj), fn(GEOMETRY, traj)
+        np.testing.assert_array_equal(getattr(a, "q", a), getattr(b, "q", b))
+    with torch.no_grad():
+        model = TASK.build_model()
+        throws = sample_throws(3, torch.Generator().manual_seed(4))
+        for method in ("network", "both"):
+            torch.testing.assert_close(refine(TASK, model, throws, method).q, refine(GEOMETRY, model, throws, method).q,
+                                       rtol=0, atol=0)

@@ -145,3 +145,22 @@ def test_stills_show_the_scene_and_change_with_time(plan, caught, tmp_path):
         assert len(np.unique(image.reshape(-1, 3), axis=0)) > 50  # meshes, shading, the objects: not blank
     changed = np.abs(images[0].astype(int) - images[1].astype(int)).sum(-1) > 30
     assert changed.mean() > 0.005  # the arm moved (and the caption's time changed)
+
+
+def test_the_push_on_the_ball_after_the_catch(plan, tmp_path):
+    """Arrows of F/m = f̈ − g (eqs. 20–23) at the seat f(q) from the catch knot on, each shown until the next."""
+    from bandprec_catching.ball import carried_push
+
+    arrows = rp.push_arrows(plan, 0)
+    first = int(np.ceil(plan.t_catch[0] / plan.dt))
+    assert [a.name for a in arrows] == [f"push_{k}" for k in range(first, plan.q.shape[1] + 1, rp.PUSH_EVERY)]
+    seats = rp._seats(plan, 0)
+    push = carried_push(seats, plan.dt)
+    for a in arrows:
+        k = int(a.name.split("_")[1])
+        np.testing.assert_allclose(a.points, [seats[k], seats[k] + rp.PUSH_SCALE * push[k]], atol=1e-12)
+        assert a.visible == pytest.approx((k * plan.dt, (k + rp.PUSH_EVERY) * plan.dt))
+    # the ball rests on the bat at the end: the push there holds it up against g
+    assert push[-1][2] > 0
+    names = set(_objects(viewer.read_commands(rp.replay_html(plan, tmp_path / "p.html", compress=False).path)))
+    assert {f"/meshcat/extras/{a.name}/shape" for a in arrows} <= names

@@ -1,6 +1,7 @@
 """bandprec-catching: the paper's ball-catching case study (Hasselbring, Frese, Röfer, Sec. 5)."""
 
 from .ball import base_time, flight, sample_throws
+from .geometry import CatchGeometry
 from .networks import CatchingModel, CatchTimeNet, TrajectoryNet
 from .planner import Catcher, Plan
 from .refinement import kinematic_correction, network_refinement, refine
@@ -11,6 +12,7 @@ from .task import START, Catching
 __all__ = [
     "BALL_FRAME",
     "START",
+    "CatchGeometry",
     "CatchTimeNet",
     "Catcher",
     "Catching",

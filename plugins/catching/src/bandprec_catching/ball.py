@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -10,6 +11,7 @@ __all__ = [
     "TARGET_VELOCITY_BOX",
     "TRACE_BACK",
     "base_time",
+    "carried_push",
     "flight",
     "sample_throws",
 ]
@@ -61,3 +63,10 @@ def sample_throws(batch: int, generator: torch.Generator, margin: float = 0.0) -
     back = torch.full((batch,), -TRACE_BACK, dtype=torch.float64)
     p0, v0 = flight(target[:, :3], target[:, 3:], back)
     return torch.cat([p0, v0], dim=1)
+
+
+def carried_push(seats: np.ndarray, dt: float) -> np.ndarray:
+    """F/m per knot 0..T of a ball carried at the seats f(q) ``[T+1, 3]`` (NumPy): the bat's push f̈ − g, with
+    f(q_{T+1}) = f(q_T) (eqs. 20–21)."""
+    p = np.concatenate([seats[:1], seats, seats[-1:]])
+    return (p[2:] - 2 * p[1:-1] + p[:-2]) / dt**2 - np.asarray(GRAVITY)

@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
         plan = catcher.plan(throws[:, :3], throws[:, 3:], refine=method)
         elapsed = time.perf_counter() - t0
         traj = plan.trajectory()
-        err = catch_error(catcher.task, traj).numpy()[plan.served] * 1e3
+        err = catch_error(catcher.task.geometry, traj).numpy()[plan.served] * 1e3
         torque, velocity = bandprec.metrics.limit_ratios(catcher.task.robot, plan.dt, traj.q, traj.q_start)
         print(f"{label:34s} {err.mean():7.2f} {np.percentile(err, 95):7.2f} {err.max():7.2f}"
               f"   {int((torque > 1).sum()):7d}  {int((velocity > 1).sum()):7d}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -12,27 +12,36 @@ from torch import nn
 
 from bandprec import DynamicsLayer, Trajectory
 
+from .collisions import CollisionChecker
+from .geometry import CatchGeometry, HasGeometry, geometry_of
 from .interpolation import at_time
 from .refinement import kinematic_correction, network_passes, refine
 
-if TYPE_CHECKING:
-    from .collisions import CollisionChecker
-    from .task import Catching
-
-__all__ = ["catch_error", "evaluate", "median_ms"]
+__all__ = ["EvaluatedTask", "catch_error", "evaluate", "median_ms"]
 
 #: The plans that get every figure: the network's own, the paper's refinement (one pass) and ours.
 FULL = ("raw", "network", "kinematic")
 
 
-def catch_error(task: Catching, trajectory: Trajectory) -> torch.Tensor:
-    """‖f(q(t_catch)) − p_catch‖ per throw, m."""
-    qc, _ = at_time(trajectory.q, trajectory.q_start, trajectory.extras["t_catch"], task.dt)
-    return (task.kinematics.position(qc, task.frame) - trajectory.extras["p_catch"]).norm(dim=-1)
+class EvaluatedTask(HasGeometry, Protocol):
+    """What :func:`evaluate` needs of a task (a :class:`~bandprec_catching.Catching`): its geometry and test loss."""
+
+    def loss_terms(self, inputs: torch.Tensor, trajectory: Trajectory, q_out: torch.Tensor) -> dict[str, torch.Tensor]: ...
+
+    def test_weights(self) -> dict[str, float]: ...
+
+    def limit_ratios(self, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def catch_error(geometry: CatchGeometry | HasGeometry, trajectory: Trajectory) -> torch.Tensor:
+    """‖f(q(t_catch)) − p_catch‖ per throw, m; ``geometry``: the task's (or the task)."""
+    geo = geometry_of(geometry)
+    qc, _ = at_time(trajectory.q, trajectory.q_start, trajectory.extras["t_catch"], geo.dt)
+    return (geo.kinematics.position(qc, geo.frame) - trajectory.extras["p_catch"]).norm(dim=-1)
 
 
 def _figures(
-    task: Catching, layer: DynamicsLayer, throws: torch.Tensor, traj: Trajectory,
+    task: EvaluatedTask, geo: CatchGeometry, layer: DynamicsLayer, throws: torch.Tensor, traj: Trajectory,
     checker: CollisionChecker | None, every: int,
 ) -> dict[str, np.ndarray]:
     """Per throw: the test loss, the peak torque and velocity ratios, the catch error (m) and collisions."""
@@ -42,7 +51,7 @@ def _figures(
     torque, velocity = task.limit_ratios(traj)
     out = {
         "loss": sum(weights[k] * v for k, v in terms.items()).numpy(), "torque": torque, "velocity": velocity,
-        "error": catch_error(task, traj).numpy(), **{f"term_{k}": (weights[k] * v).numpy() for k, v in terms.items()},
+        "error": catch_error(geo, traj).numpy(), **{f"term_{k}": (weights[k] * v).numpy() for k, v in terms.items()},
     }
     if checker is not None:
         qn = traj.q.numpy()
@@ -56,7 +65,7 @@ def _figures(
 
 @torch.no_grad()
 def evaluate(
-    task: Catching, model: nn.Module, throws: torch.Tensor, *, chunk: int = 1000, refinements: int = 3,
+    task: EvaluatedTask, model: nn.Module, throws: torch.Tensor, *, chunk: int = 1000, refinements: int = 3,
     collision_every: int = 5, brief: bool = False,
 ) -> dict[str, float]:
     """The figures of Sec. 5.5 on ``throws`` (e.g. the test grid), for the network's own plans,
@@ -66,26 +75,25 @@ def evaluate(
     network's plans and ours. ``brief``: for comparing models, only the catch error after either
     refinement (the paper's: one pass), and no timing.
     """
-    from .collisions import CollisionChecker
-
     model.eval()
-    checker = CollisionChecker(task.scene) if collision_every else None
-    layer = DynamicsLayer(task.robot, dt=task.dt)
+    geo = task.geometry
+    checker = CollisionChecker(geo.scene) if collision_every else None
+    layer = DynamicsLayer(geo.robot, dt=geo.dt)
     parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in FULL}
     passes: dict[int, list[np.ndarray]] = {} if brief else {k: [] for k in range(2, refinements + 1)}
     for x in torch.split(throws, chunk):
         raw = model(x)
-        refined = list(network_passes(task, model, x, max(1, len(passes) + 1), raw))  # the paper's, pass by pass
-        network, kinematic = refined[0], kinematic_correction(task, raw)
-        parts["raw"].append(_figures(task, layer, x, raw, checker, collision_every))
+        refined = list(network_passes(geo, model, x, max(1, len(passes) + 1), raw))  # the paper's, pass by pass
+        network, kinematic = refined[0], kinematic_correction(geo, raw)
+        parts["raw"].append(_figures(task, geo, layer, x, raw, checker, collision_every))
         if brief:
-            parts["network"].append({"error": catch_error(task, network).numpy()})
-            parts["kinematic"].append({"error": catch_error(task, kinematic).numpy()})
+            parts["network"].append({"error": catch_error(geo, network).numpy()})
+            parts["kinematic"].append({"error": catch_error(geo, kinematic).numpy()})
             continue
-        parts["kinematic"].append(_figures(task, layer, x, kinematic, checker, collision_every))
-        parts["network"].append(_figures(task, layer, x, network, None, collision_every))  # no collision check (time)
+        parts["kinematic"].append(_figures(task, geo, layer, x, kinematic, checker, collision_every))
+        parts["network"].append(_figures(task, geo, layer, x, network, None, collision_every))  # no collision check (time)
         for k in passes:
-            passes[k].append(catch_error(task, refined[k - 1]).numpy())
+            passes[k].append(catch_error(geo, refined[k - 1]).numpy())
     metrics = {"throws": float(len(throws))}
     for name in FULL:
         fig = {key: np.concatenate([p[key] for p in parts[name]]) for key in parts[name][0]}
@@ -115,7 +123,7 @@ def evaluate(
         metrics["collision_check_every_knots"] = float(collision_every)
     metrics.update({f"start_q{j}": float(v) for j, v in enumerate(model.q0.detach())})
     if not brief:
-        metrics.update(_timing(task, model, throws[:256]))
+        metrics.update(_timing(geo, model, throws[:256]))
     return metrics
 
 
@@ -130,15 +138,15 @@ def median_ms(fn: Callable[[int], object], repeats: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-def _timing(task: Catching, model: nn.Module, throws: torch.Tensor, repeats: int = 50) -> dict[str, float]:
+def _timing(geo: CatchGeometry, model: nn.Module, throws: torch.Tensor, repeats: int = 50) -> dict[str, float]:
     """Inference time including the refinement: one ball at a time (median of ``repeats``) and a batch
     of 256 (per ball), for our refinement (``kinematic``) and the paper's (``network``, one pass)."""
     out, n = {}, len(throws)
     for method in ("kinematic", "network"):
         out[f"{method}_inference_single_ms"] = median_ms(
-            lambda i, m=method: refine(task, model, throws[i % n : i % n + 1], m), repeats
+            lambda i, m=method: refine(geo, model, throws[i % n : i % n + 1], m), repeats
         )
         t0 = time.perf_counter()
-        refine(task, model, throws, method)
+        refine(geo, model, throws, method)
         out[f"{method}_inference_batched_ms_per_ball"] = 1e3 * (time.perf_counter() - t0) / n
     return out

@@ -22,7 +22,7 @@ import torch
 from bandprec import metrics
 from bandprec.plots import pyplot, save_figure
 
-from .ball import GRAVITY, flight
+from .ball import carried_push, flight
 from .scene import BALL_FRAME, BAT_FRAME, SceneConfig, robot, scene
 from .simulation import joint_path
 
@@ -78,12 +78,6 @@ def _ball_path(plan: Plan, i: int, recording: Recording | None, times: np.ndarra
     return path
 
 
-def _reaction(seats: np.ndarray, dt: float) -> np.ndarray:
-    """F/m per knot 0..T: the bat's push on a ball carried at f(q), f̈ − g, with f(q_{T+1}) = f(q_T) (eqs. 20–21)."""
-    p = np.concatenate([seats[:1], seats, seats[-1:]])
-    return (p[2:] - 2 * p[1:-1] + p[:-2]) / dt**2 - np.asarray(GRAVITY)
-
-
 def _scene_axes(ax, points: np.ndarray) -> None:
     lo, hi = points.min(0), points.max(0)
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2 + 0.05
@@ -131,7 +125,7 @@ def catch_figure(
     times = np.arange(len(knots)) * plan.dt
     seats = np.array([skeleton(q)[2] for q in knots])
     ball = _ball_path(plan, i, recording, times, seats)
-    reaction = _reaction(seats, plan.dt)
+    reaction = carried_push(seats, plan.dt)
     end = len(knots) - 1
     catch_knot = min(int(math.ceil(plan.t_catch[i] / plan.dt)), end)  # the first knot of eq. 23's sum
     picks = [0, catch_knot // 2, catch_knot, (catch_knot + end) // 2, end]

@@ -154,21 +154,21 @@ class Catcher:
         # within 4σ all of the catch-time network's inputs, and so t_catch, are finite (NaN fails the test)
         served = (timing["ok"] & (timing["input_z"] <= MAX_Z_SCORE)).numpy()
         n, q_start = len(p0), self.model.q0.detach().numpy().copy()
-        refined = None
+        geometry, refined = self.task.geometry, None
         if served.all():  # the common case, without copies
-            traj = refine_plans(self.task, self.model, throws, method, iterations, timing)
+            traj = refine_plans(geometry, self.model, throws, method, iterations, timing)
             x = traj.extras
             q, t_catch, p_catch, v_catch = traj.q.numpy(), x["t_catch"].numpy(), x["p_catch"].numpy(), x["v_catch"].numpy()
             error = x["catch_error"].numpy()
             refined = x["refined"].numpy() if "refined" in x else None
         else:
-            q = np.broadcast_to(q_start, (n, self.task.knots, len(q_start))).copy()
+            q = np.broadcast_to(q_start, (n, geometry.knots, len(q_start))).copy()
             t_catch, p_catch, v_catch, error = np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3)), np.full(n, np.nan)
             refined = np.zeros(n, dtype=bool) if method in ("kinematic", "both") else None
             if served.any():
                 index = torch.from_numpy(served)
                 traj = refine_plans(
-                    self.task, self.model, throws[index], method, iterations, {k: v[index] for k, v in timing.items()}
+                    geometry, self.model, throws[index], method, iterations, {k: v[index] for k, v in timing.items()}
                 )
                 x = traj.extras
                 q[served], t_catch[served] = traj.q.numpy(), x["t_catch"].numpy()
@@ -180,7 +180,7 @@ class Catcher:
             ok = served & (error <= tolerance)
         return Plan(
             q=q, q_start=q_start, t_catch=t_catch, p_catch=p_catch, v_catch=v_catch, ok=ok, p0=p0.copy(), v0=v0.copy(),
-            dt=self.task.dt, scene=self.task.scene, refined=refined, served=served, catch_error=error,
+            dt=geometry.dt, scene=geometry.scene, refined=refined, served=served, catch_error=error,
             reason=_reasons(ok, p0, v0, timing, error, refined, float(tolerance)), tolerance=float(tolerance),
         )
 
@@ -193,7 +193,7 @@ def _reasons(
     reason = [""] * len(ok)
     z, crosses, t_catch = timing["input_z"].numpy(), timing["ok"].numpy(), timing["t_catch"].numpy()
     for i in np.flatnonzero(~ok):
-        with np.errstate(over="ignore", invalid="ignore"):  # absurd but finite throws (issue 15, item 7)
+        with np.errstate(over="ignore", invalid="ignore"):  # absurd but finite throws (coordinates near 1e308)
             overflow = not (np.isfinite(v0[i, 2] ** 2 - 2.0 * GRAVITY[2] * p0[i, 2]) and np.isfinite(z[i])
                             and np.isfinite(t_catch[i]))
         if overflow:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
 import pinocchio as pin
@@ -24,10 +24,8 @@ from torch import nn
 
 from bandprec import Trajectory
 
+from .geometry import CatchGeometry, HasGeometry, geometry_of
 from .interpolation import at_time, joint_path
-
-if TYPE_CHECKING:
-    from .task import Catching
 
 __all__ = ["METHODS", "Method", "catch_distance", "kinematic_correction", "network_passes", "network_refinement", "refine"]
 
@@ -51,27 +49,30 @@ def _threads_for(batch: int) -> Iterator[None]:
 
 
 def network_passes(
-    task: Catching, model: nn.Module, throws: torch.Tensor, iterations: int, first: Trajectory | None = None
+    geometry: CatchGeometry | HasGeometry, model: nn.Module, throws: torch.Tensor, iterations: int,
+    first: Trajectory | None = None,
 ) -> Iterator[Trajectory]:
     """The plans after each of ``iterations`` passes of the paper's refinement (Sec. 5.5): the
     network is asked for p_catch + Σ (p_catch − f(q(t_catch))) with the catch timing of its
-    unrefined plan ``first`` (computed if not given)."""
+    unrefined plan ``first`` (computed if not given). ``geometry``: the task's (or the task)."""
+    geo = geometry_of(geometry)
     traj = model(throws) if first is None else first
     aim = torch.zeros_like(throws[:, :3])
     for _ in range(iterations):
-        qc, _ = at_time(traj.q, traj.q_start, traj.extras["t_catch"], task.dt)
-        aim = aim + traj.extras["p_catch"] - task.kinematics.position(qc, task.frame)
+        qc, _ = at_time(traj.q, traj.q_start, traj.extras["t_catch"], geo.dt)
+        aim = aim + traj.extras["p_catch"] - geo.kinematics.position(qc, geo.frame)
         traj = model(throws, aim=aim, timing=traj.extras)
         yield traj
 
 
 def network_refinement(
-    task: Catching, model: nn.Module, throws: torch.Tensor, iterations: int = 1, timing: dict[str, torch.Tensor] | None = None
+    geometry: CatchGeometry | HasGeometry, model: nn.Module, throws: torch.Tensor, iterations: int = 1,
+    timing: dict[str, torch.Tensor] | None = None,
 ) -> Trajectory:
     """The paper's refinement (Sec. 5.5), ``iterations`` passes (:func:`network_passes`); ``timing``:
     the model's :meth:`~bandprec_catching.networks.CatchingModel.timing` of ``throws``, if computed already."""
     traj = model(throws, timing=timing)
-    for refined in network_passes(task, model, throws, iterations, traj):
+    for refined in network_passes(geometry, model, throws, iterations, traj):
         traj = refined
     return traj
 
@@ -132,7 +133,8 @@ def _catch_steps(
 
 
 def kinematic_correction(
-    task: Catching, trajectory: Trajectory, *, iterations: int = 10, tolerance: float = 1e-7, damping: float = 1e-12
+    geometry: CatchGeometry | HasGeometry, trajectory: Trajectory, *, iterations: int = 10, tolerance: float = 1e-7,
+    damping: float = 1e-12,
 ) -> Trajectory:
     """Our refinement (module docstring): f(q(t_catch)) = p_catch to ``tolerance`` (m, in at most
     ``iterations`` Gauss–Newton steps), with the bat axis at the catch and the start unchanged.
@@ -142,16 +144,17 @@ def kinematic_correction(
     ``[B]``: the returned plan's ‖f(q(t_catch)) − p_catch‖ (m), from the solve's own residuals.
 
     On the UR10 the 5 constraints fix the step of the first five joints; the sixth, which
-    spins the bat about its axis, stays put. Joint ranges are not enforced.
+    spins the bat about its axis, stays put. Joint ranges are not enforced. ``geometry``: the task's (or the task).
     """
-    robot = task.robot
+    geo = geometry_of(geometry)
+    robot = geo.robot
     q = trajectory.q.detach().to(torch.float64)
     qn = q.numpy()
     start = trajectory.q_start.detach().to(torch.float64).numpy()
-    qc, last = _catch_configuration(qn, start, trajectory.extras["t_catch"].detach().numpy(), task.dt)
+    qc, last = _catch_configuration(qn, start, trajectory.extras["t_catch"].detach().numpy(), geo.dt)
     target = trajectory.extras["p_catch"].detach().numpy()
     delta, converged, before, after = _catch_steps(
-        robot.model, robot.data, task.frame, qc, target, iterations, tolerance, damping
+        robot.model, robot.data, geo.frame, qc, target, iterations, tolerance, damping
     )
     converged &= last >= 1  # the ramp cannot move a catch before knot 1 (its other end is the fixed start)
     delta[~converged] = 0.0
@@ -170,39 +173,41 @@ def _catch_configuration(q: np.ndarray, start: np.ndarray, t: np.ndarray, dt: fl
     return joint_path(q, start, dt, t[:, None])[:, 0], k
 
 
-def catch_distance(task: Catching, trajectory: Trajectory) -> np.ndarray:
+def catch_distance(geometry: CatchGeometry | HasGeometry, trajectory: Trajectory) -> np.ndarray:
     """‖f(q(t_catch)) − p_catch‖ per throw (m) with Pinocchio: the cheap twin of ``evaluation.catch_error``
     (q(t) of eq. 4 by :func:`~bandprec_catching.interpolation.joint_path`, then a few µs per throw)."""
-    model, data = task.robot.model, task.robot.data
+    geo = geometry_of(geometry)
+    model, data = geo.robot.model, geo.robot.data
     q = trajectory.q.detach().to(torch.float64).numpy()
     start = trajectory.q_start.detach().to(torch.float64).numpy()
     start = start if start.ndim == 2 else start[:, 1]
     t = trajectory.extras["t_catch"].detach().to(torch.float64).numpy()
     target = trajectory.extras["p_catch"].detach().numpy()
     out = np.empty(len(q))
-    for i, qc in enumerate(joint_path(q, start, task.dt, t[:, None])[:, 0]):
+    for i, qc in enumerate(joint_path(q, start, geo.dt, t[:, None])[:, 0]):
         pin.forwardKinematics(model, data, qc)
-        out[i] = math.dist(pin.updateFramePlacement(model, data, task.frame).translation, target[i])
+        out[i] = math.dist(pin.updateFramePlacement(model, data, geo.frame).translation, target[i])
     return out
 
 
 def refine(
-    task: Catching, model: nn.Module, throws: torch.Tensor, method: Method = "kinematic", iterations: int = 1,
-    timing: dict[str, torch.Tensor] | None = None,
+    geometry: CatchGeometry | HasGeometry, model: nn.Module, throws: torch.Tensor, method: Method = "kinematic",
+    iterations: int = 1, timing: dict[str, torch.Tensor] | None = None,
 ) -> Trajectory:
     """The planned trajectories for ``throws`` ``[B, 6]``, refined by ``method`` (module docstring);
     ``iterations``: passes of the network refinement (``"network"``, ``"both"``); ``timing``: the
     model's ``timing(throws)``, if computed already. ``extras["catch_error"]`` ``[B]`` holds each
-    plan's ‖f(q(t_catch)) − p_catch‖ (m)."""
+    plan's ‖f(q(t_catch)) − p_catch‖ (m). ``geometry``: the task's (or the task)."""
     if method not in METHODS:
         raise ValueError(f"refinement method must be one of {METHODS}, got {method!r}")
+    geo = geometry_of(geometry)
     with _threads_for(len(throws)), torch.no_grad():
         if method in ("network", "both") and iterations > 0:
-            traj = network_refinement(task, model, throws, iterations, timing)
+            traj = network_refinement(geo, model, throws, iterations, timing)
         else:
             traj = model(throws, timing=timing)
         if method in ("kinematic", "both"):
-            traj = kinematic_correction(task, traj)
+            traj = kinematic_correction(geo, traj)
         else:
-            traj.extras["catch_error"] = torch.from_numpy(catch_distance(task, traj))
+            traj.extras["catch_error"] = torch.from_numpy(catch_distance(geo, traj))
     return traj

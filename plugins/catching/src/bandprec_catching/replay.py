@@ -24,7 +24,7 @@ import torch
 from bandprec import viewer
 from bandprec.robots import ur10_urdf
 
-from .ball import flight
+from .ball import carried_push, flight
 from .collisions import MOUNT_SIZE
 from .scene import BALL_FRAME, BAT_FRAME, robot, scene
 
@@ -32,13 +32,17 @@ if TYPE_CHECKING:
     from .planner import Plan
     from .simulation import ContactConfig, Recording, SimulationResult
 
-__all__ = ["CAUGHT_COLOR", "LOST_COLOR", "PLANNED_COLOR", "camera", "replay_html", "scene_objects", "write_replays"]
+__all__ = [
+    "CAUGHT_COLOR", "LOST_COLOR", "PLANNED_COLOR", "PUSH_COLOR", "camera", "push_arrows", "replay_html", "scene_objects",
+    "write_replays",
+]
 
 PLANNED_COLOR = "#ff8c00"  #: the ball and its predicted flight
 CAUGHT_COLOR = "#2ca02c"  #: the simulated ball when it was caught
 LOST_COLOR = "#d62728"  #: the simulated ball when it bounced out or was missed
 BAT_COLOR = "#c8102e"
 PEDESTAL_COLOR = "#8a8d91"
+PUSH_COLOR = "#9467bd"  #: the bat's push on the ball after the catch
 #: The simulated path is resampled at this spacing (s): fine enough for a 4 ms impact.
 SIM_STEP = 0.002
 
@@ -98,6 +102,23 @@ def _ball_path(
     return times[keep], points[keep]
 
 
+#: Knots between the arrows of the bat's push, and their length per m/s² (g: about 10 cm).
+PUSH_EVERY, PUSH_SCALE = 10, 0.01
+
+
+def push_arrows(plan: Plan, i: int = 0) -> list[viewer.SceneObject]:
+    """The bat's push on the ball it carries, F/m = f̈ − g (eqs. 20–23), from the catch on: an arrow at the seat f(q)
+    every :data:`PUSH_EVERY` knots, each shown until the next one."""
+    seats = _seats(plan, i)
+    push = carried_push(seats, plan.dt)
+    first = min(int(math.ceil(float(plan.t_catch[i]) / plan.dt)), len(seats) - 1)
+    return [
+        viewer.arrow(f"push_{k}", seats[k], seats[k] + PUSH_SCALE * push[k], PUSH_COLOR, radius=0.003, opacity=0.9,
+                     visible=(k * plan.dt, (k + PUSH_EVERY) * plan.dt))
+        for k in range(first, len(seats), PUSH_EVERY)
+    ]
+
+
 def scene_objects(
     plan: Plan, i: int = 0, recording: Recording | None = None, verdict: str | None = None
 ) -> list[viewer.SceneObject]:
@@ -124,6 +145,7 @@ def scene_objects(
         p, v = plan.p_catch[i], plan.v_catch[i]
         objects.append(viewer.marker("catch_point", p, "#1f77b4", radius=0.012, opacity=0.8))
         objects.append(viewer.arrow("catch_velocity", p - 0.05 * v, p, "#1f77b4", radius=0.004, opacity=0.8))
+        objects += push_arrows(plan, i)
     times, path = _ball_path(plan, i, recording, free=verdict is not None)
     color = PLANNED_COLOR if verdict is None else CAUGHT_COLOR if verdict == CAUGHT else LOST_COLOR
     if recording is not None:

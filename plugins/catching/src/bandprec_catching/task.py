@@ -14,8 +14,9 @@ import bandprec
 from bandprec import Kinematics, Task, Trajectory
 from bandprec.tasks import PAPER_DYNAMICS_WEIGHTS, Option
 
-from . import loss
+from . import evaluation, loss
 from .ball import sample_throws
+from .geometry import CatchGeometry
 from .networks import CatchingModel
 from .scene import BALL_FRAME, SceneConfig, robot
 
@@ -147,6 +148,11 @@ class Catching(Task):
     def dt(self) -> float:
         return 0.008
 
+    @property
+    def geometry(self) -> CatchGeometry:
+        """What the refinements and the evaluation need of the task (:mod:`~bandprec_catching.geometry`)."""
+        return CatchGeometry(self._robot, self.kinematics, self.frame, self.dt, self.knots, self.scene)
+
     def sample(self, batch: int, generator: torch.Generator) -> torch.Tensor:
         return sample_throws(batch, generator, float(self.options["sample_margin"]))
 
@@ -254,9 +260,7 @@ class Catching(Task):
 
     @torch.no_grad()
     def evaluate(self, model: nn.Module, inputs: torch.Tensor) -> dict[str, float]:
-        from .evaluation import evaluate
-
-        return evaluate(self, model, inputs)
+        return evaluation.evaluate(self, model, inputs)
 
     def limit_ratios(self, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
         return bandprec.metrics.limit_ratios(self._robot, self.dt, trajectory.q, trajectory.q_start)
