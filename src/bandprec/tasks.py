@@ -221,6 +221,8 @@ class Task(ABC):
     options_schema: Mapping[str, Option] = {}
     #: Trainer settings this task prefers (``bandprec.train.TrainConfig`` fields).
     default_train: Mapping[str, Any] = {}
+    #: The units of the task's loss terms, shown in the progress bar (e.g. ``{"position": "m²"}``; none: no unit).
+    term_units: Mapping[str, str] = {}
 
     def __init__(self, **options: Any) -> None:
         name = type(self).__name__

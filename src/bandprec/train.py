@@ -295,7 +295,7 @@ def train(
                 log.write(row)
                 if bar is not None:
                     bar.update(1)
-                    bar.set_postfix_str(_postfix(row), refresh=False)
+                    bar.set_postfix_str(_postfix(row, task.term_units), refresh=False)
                 if step % config.checkpoint_every == 0 and step < config.steps:
                     pending = state(step)
             if step != start and step != saved_step:  # the end, or a graceful stop: no next step checks this state
@@ -376,8 +376,10 @@ def _train_step(
     return row
 
 
-def _postfix(row: Mapping[str, float]) -> str:
+def _postfix(row: Mapping[str, float], units: Mapping[str, str]) -> str:
+    """The unweighted loss terms with their units (the dynamics terms are dimensionless, eqs. 7, 9, 10)."""
     skip = {"step", "lr", "time"}
     return " ".join(
-        f"{k}={v:.3g}" for k, v in row.items() if k not in skip and not k.startswith(("w_", "x_", "step_"))
+        f"{k}={v:.3g}" + (f" {units[k]}" if units.get(k) else "")
+        for k, v in row.items() if k not in skip and not k.startswith(("w_", "x_", "step_"))
     )

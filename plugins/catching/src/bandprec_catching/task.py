@@ -122,6 +122,11 @@ class Catching(Task):
     # and balance terms are blended in (docs/catching.md; configs/catching_paper.json is that recipe). The default
     # decays × 0.9 every 300 steps over 6000 steps, and the velocity-limit term of training starts at 80 % of
     # q̇* instead of 90 % (eq. 10's c), a margin for the network's approximation error (the test loss keeps 90 %).
+    #: eqs. 16–18, 23, the footnote's shoulder-lift term and the mount term
+    term_units: Mapping[str, str] = {
+        "position": "m²", "velocity": "m²/s²", "rotation": "m²/s²", "balance": "m²/s⁴", "shoulder_lift": "rad²",
+        "mount_clearance": "m²",
+    }
     default_train: Mapping[str, Any] = {
         "steps": 6000, "batch_size": 16, "optimizer": "SGD", "lr": 5e-4, "lr_decay": 0.9, "lr_decay_every": 300,
         "velocity_limit_fraction": 0.8,

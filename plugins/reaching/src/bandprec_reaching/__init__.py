@@ -132,6 +132,7 @@ class Reaching(Task):
     # position term's curvature in H; a cosine decay to 0 settles the last millimetres. (lr 1e-2 is unstable
     # with this network: docs/benchmarks.md.)
     default_train = {"steps": 5000, "lr": 3e-3, "lr_schedule": "cosine", "batch_size": 16}
+    term_units = {"position": "m²"}  # the orientation term compares unit vectors: no unit
 
     def __init__(self, **options: object) -> None:
         super().__init__(**options)
