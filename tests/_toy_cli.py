@@ -27,14 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _toy import Toy
 
 import bandprec
-from bandprec import rundir
+from bandprec import atomic, rundir, runlog
 from bandprec.cli import main
 
-try:
-    from bandprec import runlog
-except ImportError:  # the log still in rundir
-    runlog = rundir
-_FILE_MODULES = {rundir, runlog}
+_FILE_MODULES = {atomic, rundir, runlog}  # the modules that open the run's files
 
 
 def _die() -> None:

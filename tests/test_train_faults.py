@@ -16,7 +16,7 @@ import torch
 from _toy import Toy
 
 import bandprec
-from bandprec import rundir
+from bandprec import atomic
 from bandprec import train as tr
 
 
@@ -207,7 +207,7 @@ def test_a_full_disk_is_reported_and_leaves_no_temporary_file(tmp_path, monkeypa
     def full_disk_open(p, mode="r", *args, **kwargs):
         return _FullDisk(p, mode) if "checkpoint" in str(p) else builtins.open(p, mode, *args, **kwargs)
 
-    monkeypatch.setattr(rundir, "open", full_disk_open, raising=False)  # the module that writes the run's files
+    monkeypatch.setattr(atomic, "open", full_disk_open, raising=False)  # the module that writes the run's files
     with pytest.raises(OSError, match=r"writing .*checkpoint\.pt failed.*disk may be full") as info:
         tr.save_atomic({"format": 1, "step": 2, "model": {"w": torch.zeros(300_000)}}, path)
     assert info.value.errno == errno.ENOSPC and isinstance(info.value, _error("BandprecError"))

@@ -350,12 +350,13 @@ class Backward:
             bad = (unmodelled > 0.5 * np.abs(decrease)) & (unmodelled > MISMATCH * np.abs(loss_now[todo]))
             if not bad.any():
                 break
-            for k, term in enumerate(self.terms):
+            learn = bad & ~taken[todo]  # where the steps are taken as they are, the radius shrinks instead
+            added = False
+            for k, term in enumerate(self.terms if learn.any() else ()):
                 rows = residuals[k].shape[2]
                 now, later = self.jacobian(term, sub, rows), self.jacobian(term, ahead, rows)
                 shape = residuals[k][todo].shape
                 scale_now, scale_later = np.broadcast_to(now.scale, shape), np.broadcast_to(later.scale, shape)
-                learn = bad & ~taken[todo]  # where the steps are taken as they are, the radius shrinks instead
                 woken = (scale_now == 0.0) & (scale_later != 0.0) & learn[:, None, None]
                 if not woken.any():
                     continue
@@ -368,11 +369,13 @@ class Backward:
                 if extra[k] is None:
                     extra[k] = np.zeros(residuals[k].shape)
                 extra[k][todo] = np.maximum(extra[k][todo], curvature)
+                added = True
             todo = todo[bad]
-            sub = ctx.subset(todo)
-            _, _, ab[todo], _ = self.assemble(
-                sub, [r[todo] for r in residuals], weights[todo], False, [None if e is None else e[todo] for e in extra]
-            )
+            if added:  # H changes only where rows got curvature; a shrunk radius alone needs no new H
+                sub = ctx.subset(todo)
+                _, _, ab[todo], _ = self.assemble(
+                    sub, [r[todo] for r in residuals], weights[todo], False, [None if e is None else e[todo] for e in extra]
+                )
             shrink = todo[taken[todo]]
             radius[shrink] = 0.25 * np.linalg.norm(steps.steps[shrink], axis=1)
             redo = trust_region_steps(

@@ -80,13 +80,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from .rundir import RunDir, _write_atomic, load_run
+    from .atomic import write_atomic
+    from .rundir import RunDir, load_run
 
     run_dir = _path(args.run_dir, "the run directory")
     config, task, model = load_run(run_dir)
     metrics = task.evaluate(model, task.test_inputs())
     out = RunDir(run_dir).eval
-    _write_atomic(out, (json.dumps(metrics, indent=2) + "\n").encode())  # before printing: `| head` may close stdout
+    write_atomic(out, (json.dumps(metrics, indent=2) + "\n").encode())  # before printing: `| head` may close stdout
     width = max(len(k) for k in metrics)
     print(f"{'metric':{width}s}  value")
     for k, v in metrics.items():

@@ -12,8 +12,6 @@ the file's zip archive (which ``torch.load`` does not) and the finiteness of eve
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import hashlib
 import io
 import json
@@ -21,14 +19,16 @@ import os
 import pickle
 import zipfile
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from .atomic import write_atomic
 from .config import TrainConfig, _json_kind
-from .errors import CheckpointError, CorruptFileError, WriteError
+from .errors import CheckpointError, CorruptFileError
 from .tasks import Task, load_task
 
 __all__ = [
@@ -61,25 +61,17 @@ FORMAT = 1
 CHECKSUM = "sha256"
 
 
+@dataclass(frozen=True)
 class RunDir:
     """A run directory and the paths of its files: ``RunDir("runs/x").checkpoint`` is ``runs/x/checkpoint.pt``."""
 
-    __slots__ = ("path",)
+    path: Path
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
-        self.path = Path(path)
+        object.__setattr__(self, "path", Path(path))
 
     def __fspath__(self) -> str:
         return os.fspath(self.path)
-
-    def __repr__(self) -> str:
-        return f"RunDir({str(self.path)!r})"
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, RunDir) and other.path == self.path
-
-    def __hash__(self) -> int:
-        return hash(self.path)
 
     @property
     def config(self) -> Path:
@@ -160,35 +152,6 @@ def _first_non_finite(obj: Any, where: str = "") -> str | None:
     return None
 
 
-_DISK_FULL = {getattr(errno, name) for name in ("ENOSPC", "EDQUOT", "EFBIG", "EIO") if hasattr(errno, name)}
-
-
-def _write_failed(path: Path, exc: OSError) -> WriteError:
-    reason = exc.strerror or str(exc) or type(exc).__name__
-    message = f"writing {path} failed: {reason}"
-    if exc.errno in _DISK_FULL:
-        message += "; the disk may be full: free space and resume (--resume)"
-    return WriteError(message, exc.errno)
-
-
-def _write_atomic(path: Path, data: bytes | memoryview) -> None:
-    """Write ``data`` to a temporary file beside ``path``, fsync, rename over ``path``; on any failure remove the
-    temporary file and leave ``path`` as it was (an ``OSError`` becomes :class:`~bandprec.errors.WriteError`)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
-        if isinstance(exc, OSError) and not isinstance(exc, WriteError):
-            raise _write_failed(path, exc) from exc
-        raise
-
-
 def save_atomic(obj: Any, path: str | os.PathLike[str]) -> None:
     """``torch.save`` atomically: serialise in memory, write a temporary file beside ``path``, fsync, rename.
 
@@ -202,7 +165,7 @@ def save_atomic(obj: Any, path: str | os.PathLike[str]) -> None:
         obj[CHECKSUM] = _checksum(obj)
     buffer = io.BytesIO()
     torch.save(obj, buffer)
-    _write_atomic(path, buffer.getbuffer())
+    write_atomic(path, buffer.getbuffer())
 
 
 def _load_failure(exc: Exception) -> str:
@@ -316,7 +279,7 @@ def write_run_config(run_dir: str | os.PathLike[str], config: TrainConfig, chang
     data = config.to_dict()
     if changes:
         data["changes"] = changes
-    _write_atomic(RunDir(run_dir).config, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
+    write_atomic(RunDir(run_dir).config, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
 
 
 def load_run(run_dir: str | os.PathLike[str]) -> tuple[TrainConfig, Task, nn.Module]:

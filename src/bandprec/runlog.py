@@ -11,7 +11,8 @@ import io
 import os
 from pathlib import Path
 
-from .rundir import RunDir, _write_atomic
+from .atomic import write_atomic
+from .rundir import RunDir
 
 __all__ = ["RunLog"]
 
@@ -42,7 +43,7 @@ class RunLog:
                 writer = csv.DictWriter(kept, fieldnames=self.columns)
                 writer.writeheader()
                 writer.writerows(rows)
-            _write_atomic(path, kept.getvalue().encode())
+            write_atomic(path, kept.getvalue().encode())
         self.fh = open(path, "a", newline="")  # noqa: SIM115 - open for the run, closed by close()
         self.writer: csv.DictWriter | None = None
         if self.columns:

@@ -11,14 +11,13 @@ import json
 import os
 import re
 import struct
-import tempfile
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 from .objects import Camera
 
-__all__ = ["OfflineWindow", "check_output_path", "read_commands", "require_meshcat", "write_atomic"]
+__all__ = ["OfflineWindow", "check_output_path", "read_commands", "require_meshcat"]
 
 _INSTALL = "pip install 'bandprec[viz]'"
 _COMMANDS_ID = "bandprec-commands"
@@ -68,19 +67,6 @@ def read_commands(path: str | os.PathLike[str]) -> list[dict]:
         commands.append(umsgpack.unpackb(blob[i + 4: i + 4 + n]))
         i += 4 + n
     return commands
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file beside it: the file is whole or untouched."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class OfflineWindow:

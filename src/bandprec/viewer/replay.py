@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from ..atomic import write_atomic
 from ..robot import Robot
 from .objects import Camera, SceneObject, translation
-from .page import OfflineWindow, check_output_path, require_meshcat, write_atomic
+from .page import OfflineWindow, check_output_path, require_meshcat
 from .shapes import add_object
 from .urdf import base_offset, frame_id, joint_map, load_visuals, robot_model, robot_name
 
@@ -136,7 +137,7 @@ def replay_html(
         "compress": compress,
     }
     text = vis.static_html()
-    write_atomic(out, text)
+    write_atomic(out, text.encode("utf-8"))
     meshes = sum(1 for _g, node, _s in nodes if window.has_object(f"/meshcat/{node}"))
     return Replay(out, duration, len(times), meshes, tuple(g.name for g, _n, _s in nodes), out.stat().st_size)
 
