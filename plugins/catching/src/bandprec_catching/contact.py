@@ -22,7 +22,7 @@ import numpy as np
 
 from .scene import SceneConfig
 
-__all__ = ["ContactConfig", "contact_model", "measure_restitution", "require_mujoco"]
+__all__ = ["CONES", "ContactConfig", "contact_model", "measure_restitution", "require_mujoco"]
 
 
 def require_mujoco() -> ModuleType:
@@ -52,6 +52,8 @@ class ContactConfig:
     seat_tolerance: float = 0.01  #: m, the ball's centre within this of f(q): seated in the torus
     rest_speed: float = 0.1  #: m/s, the ball's speed relative to the bat at the end of the hold
     approach: float = 0.3  #: m; the simulation starts 50 ms before the ball comes this close to the bat
+    cone: str = "elliptic"  #: MuJoCo's friction cone: elliptic, or pyramidal (MuJoCo's own default)
+    bat_delay: float = 0.0  #: s, the bat's timing error: it runs its plan this much late (< 0: early)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.restitution < 1.0:
@@ -66,6 +68,10 @@ class ContactConfig:
             raise ValueError("segments must be ≥ 8, hold ≥ 0 and seat_tolerance > 0")
         if min(self.timestep, self.rest_speed, self.approach) <= 0:
             raise ValueError("timestep, rest_speed and approach must be positive")
+        if self.cone not in CONES:
+            raise ValueError(f"cone must be one of {', '.join(CONES)}, got {self.cone!r}")
+        if not abs(self.bat_delay) <= 0.1:
+            raise ValueError(f"bat_delay must lie within ±0.1 s, got {self.bat_delay!r}")
 
     @property
     def solref(self) -> tuple[float, float]:
@@ -73,6 +79,9 @@ class ContactConfig:
         zeta = _calibrated_damping_ratio(self.restitution, self.contact_time, self.timestep, self.segments)
         return _time_constant(zeta, self.contact_time), zeta
 
+
+#: MuJoCo's friction cones.
+CONES = ("elliptic", "pyramidal")
 
 #: Phases of the first contact within a physics step that the calibration averages over.
 _PHASES = (0.0, 0.25, 0.5, 0.75)
@@ -131,7 +140,7 @@ def _model_xml(scene_config: SceneConfig, contact: ContactConfig, tc: float, zet
     inertia = contact.ball_inertia * m * rb**2
     xml = f"""
 <mujoco model="bandprec_catching_contact">
-  <option timestep="{contact.timestep}" gravity="0 0 -9.81" integrator="Euler" cone="elliptic"/>
+  <option timestep="{contact.timestep}" gravity="0 0 -9.81" integrator="Euler" cone="{contact.cone}"/>
   <default>
     <geom condim="6" solref="{tc:.9g} {zeta:.9g}" solimp="0.99 0.99 0.001"
           friction="{contact.friction} {contact.torsional_friction} {contact.rolling_friction}"/>

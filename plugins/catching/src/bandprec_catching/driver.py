@@ -34,6 +34,7 @@ from .scene import BALL_FRAME, BAT_FRAME, SceneConfig, scene
 __all__ = [
     "BOUNCED",
     "CAUGHT",
+    "BatKinematics",
     "MISSED",
     "NOT_SERVED",
     "Outcome",
@@ -89,8 +90,34 @@ class SimulationResult:
         return {v: int((self.verdict == v).sum()) for v in (CAUGHT, BOUNCED, MISSED, NOT_SERVED)}
 
 
+class BatKinematics:
+    """The Pinocchio scene's bat and ball-seat placements, shared by every engine."""
+
+    def __init__(self, scene_config: SceneConfig) -> None:
+        self.model = scene(scene_config)
+        self.data = self.model.createData()
+        self.bat_frame = self.model.getFrameId(BAT_FRAME)
+        self.ball_frame = self.model.getFrameId(BALL_FRAME)
+
+    def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bat position, rotation and ball-seat position f(q) for configurations ``[S, D]``."""
+        pos, rot, seat = np.empty((len(q), 3)), np.empty((len(q), 3, 3)), np.empty((len(q), 3))
+        for s, qs in enumerate(q):
+            pin.forwardKinematics(self.model, self.data, qs)
+            bat = pin.updateFramePlacement(self.model, self.data, self.bat_frame)
+            pos[s], rot[s] = bat.translation, bat.rotation
+            seat[s] = pin.updateFramePlacement(self.model, self.data, self.ball_frame).translation
+        return pos, rot, seat
+
+
 class Simulator:
-    """The MuJoCo model and data, and the Pinocchio scene for the bat's forward kinematics."""
+    """The MuJoCo engine: its model and data, and the bat's kinematics (:class:`BatKinematics`).
+
+    An engine has ``contact``, ``scene_config``, ``poses`` (a :class:`BatKinematics`) and
+    ``drive`` (the signature of :func:`drive` without ``sim``); :func:`simulate_one` needs no more.
+    """
+
+    engine = "mujoco"
 
     def __init__(self, scene_config: SceneConfig, contact: ContactConfig) -> None:
         self.mj = require_mujoco()
@@ -98,23 +125,14 @@ class Simulator:
         self.scene_config = scene_config
         self.model = contact_model(scene_config, contact)
         self.data = self.mj.MjData(self.model)
-        self.pin_model = scene(scene_config)
-        self.pin_data = self.pin_model.createData()
-        self.bat_frame = self.pin_model.getFrameId(BAT_FRAME)
-        self.ball_frame = self.pin_model.getFrameId(BALL_FRAME)
-        self.ball_body = self.model.body("ball").id
-        self.bat_body = self.model.body("bat").id
-        self.ball_geom = self.model.geom("ball").id
+        self.poses = BatKinematics(scene_config)
 
-    def poses(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Bat position, rotation and ball-seat position f(q) for configurations ``[S, D]``."""
-        pos, rot, seat = np.empty((len(q), 3)), np.empty((len(q), 3, 3)), np.empty((len(q), 3))
-        for s, qs in enumerate(q):
-            pin.forwardKinematics(self.pin_model, self.pin_data, qs)
-            bat = pin.updateFramePlacement(self.pin_model, self.pin_data, self.bat_frame)
-            pos[s], rot[s] = bat.translation, bat.rotation
-            seat[s] = pin.updateFramePlacement(self.pin_model, self.pin_data, self.ball_frame).translation
-        return pos, rot, seat
+    def drive(
+        self, times: np.ndarray, bat_pos: np.ndarray, bat_rot: np.ndarray,
+        ball_position: np.ndarray, ball_velocity: np.ndarray, t_end: float, seat: np.ndarray, record: bool = False,
+    ) -> Outcome:
+        """:func:`drive` in this engine."""
+        return drive(self, times, bat_pos, bat_rot, ball_position, ball_velocity, t_end, seat, record)
 
 
 class Outcome(NamedTuple):
@@ -195,7 +213,8 @@ def drive(
 def simulate_one(
     sim: Simulator, q: np.ndarray, q_start: np.ndarray, dt: float, p0: np.ndarray, v0: np.ndarray, record: bool = False
 ) -> Outcome:
-    """Simulate one planned throw: the bat follows q (knots 1..T after q_start), then rests for ``hold``."""
+    """Simulate one planned throw: the bat follows q (knots 1..T after q_start; ``contact.bat_delay`` late), then
+    rests for ``hold``."""
     c = sim.contact
     t_end = len(q) * dt
     # start 50 ms before the ball first comes within `approach` of the bat (checked at the knots)
@@ -207,7 +226,8 @@ def simulate_one(
     if len(near) == 0:
         return Outcome(MISSED, 0.0, 0.0, 0.0, float(np.linalg.norm(ball_knots[-1] - seat)), 0.0, None)
     t0 = max(0.0, knot_times[near[0]] - 0.05)
+    t_end += max(c.bat_delay, 0.0)  # a late bat ends late
     times = t0 + c.timestep * np.arange(int(math.ceil((t_end + c.hold - t0) / c.timestep)) + 1)
-    bat_pos, bat_rot, _ = sim.poses(joint_path(q, q_start, dt, times))
+    bat_pos, bat_rot, _ = sim.poses(joint_path(q, q_start, dt, times - c.bat_delay))
     pb, vb = flight(torch.from_numpy(p0), torch.from_numpy(v0), torch.tensor(t0, dtype=torch.float64))
-    return drive(sim, times, bat_pos, bat_rot, pb.numpy(), vb.numpy(), t_end, seat, record)
+    return sim.drive(times, bat_pos, bat_rot, pb.numpy(), vb.numpy(), t_end, seat, record)

@@ -34,6 +34,7 @@ from .scene import SceneConfig
 __all__ = [
     "CAUGHT",
     "BOUNCED",
+    "ENGINES",
     "MISSED",
     "NOT_SERVED",
     "ContactConfig",
@@ -44,11 +45,27 @@ __all__ = [
     "contact_model",
     "drive",
     "joint_path",
+    "make_simulator",
     "measure_restitution",
     "simulate",
     "simulate_one",
     "subset",
 ]
+
+
+#: The physics engines: MuJoCo (soft contact, the default) and Drake (hydroelastic contact, the ``drake`` extra).
+ENGINES = ("mujoco", "drake")
+
+
+def make_simulator(engine: str, scene_config: SceneConfig, contact: ContactConfig) -> Simulator:
+    """The simulator of ``engine`` (one of :data:`ENGINES`) for this scene and contact."""
+    if engine == "mujoco":
+        return Simulator(scene_config, contact)
+    if engine == "drake":
+        from .hydroelastic import DrakeSimulator
+
+        return DrakeSimulator(scene_config, contact)
+    raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
 
 
 def simulate(
@@ -57,18 +74,20 @@ def simulate(
     scene_config: SceneConfig | None = None,
     record: bool = False,
     workers: int = 0,
+    engine: str = "mujoco",
 ) -> SimulationResult:
     """Simulate every served throw of a :class:`~bandprec_catching.planner.Plan` (its ``p0``, ``v0``, ``q``),
     the ones that are not ``ok`` too (their verdict shows what the flag predicts); the others are "not served".
 
     ``scene_config``: the simulated geometry (default: the plan's own, ``plan.scene``).
     ``workers`` > 1 splits the throws over that many processes (same results, in the Plan's order).
+    ``engine``: one of :data:`ENGINES`.
     """
     scene_config = plan.scene if scene_config is None else scene_config
     n = len(plan.q)
     if workers > 1 and n > 1:
-        return _simulate_in_parallel(plan, contact, scene_config, record, workers)
-    sim = Simulator(scene_config, contact)
+        return _simulate_in_parallel(plan, contact, scene_config, record, workers, engine)
+    sim = make_simulator(engine, scene_config, contact)
     served = plan.ok if plan.served is None else plan.served  # plans that are not ok are simulated too
     verdict = np.full(n, NOT_SERVED, dtype=object)
     touched = np.zeros(n, dtype=bool)
@@ -94,7 +113,7 @@ def subset(plan: Plan, index: np.ndarray) -> Plan:
 
 
 def _simulate_in_parallel(
-    plan: Plan, contact: ContactConfig, scene_config: SceneConfig, record: bool, workers: int
+    plan: Plan, contact: ContactConfig, scene_config: SceneConfig, record: bool, workers: int, engine: str
 ) -> SimulationResult:
     """Contiguous shares of the throws in ``workers - 1`` helper processes and this one."""
     from bandprec.workers import BatchWorkers
@@ -103,7 +122,7 @@ def _simulate_in_parallel(
     index = np.arange(len(plan.q))
     try:
         shares = pool.shares(len(index))
-        jobs = [(subset(plan, index[share]), contact, scene_config, record) for share in shares]
+        jobs = [(subset(plan, index[share]), contact, scene_config, record, engine) for share in shares]
         for k, job in enumerate(jobs[:-1]):
             pool.submit(k, job)
         last = _simulate_job(jobs[-1])
@@ -117,7 +136,7 @@ def _simulate_in_parallel(
     )
 
 
-def _simulate_job(job: tuple[Plan, ContactConfig, SceneConfig, bool]) -> SimulationResult:
+def _simulate_job(job: tuple[Plan, ContactConfig, SceneConfig, bool, str]) -> SimulationResult:
     """One worker's share: :func:`simulate` of a sub-plan (module level, so that it pickles)."""
-    plan, contact, scene_config, record = job
-    return simulate(plan, contact, scene_config, record)
+    plan, contact, scene_config, record, engine = job
+    return simulate(plan, contact, scene_config, record, engine=engine)
