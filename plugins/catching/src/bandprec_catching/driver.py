@@ -18,6 +18,7 @@ then, from the analytic state (MuJoCo's Euler step would drift by ≈ g·t·h/2,
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -41,6 +42,8 @@ __all__ = [
     "Recording",
     "SimulationResult",
     "Simulator",
+    "StepLog",
+    "bat_velocities",
     "drive",
     "simulate_one",
 ]
@@ -147,6 +150,88 @@ class Outcome(NamedTuple):
     recording: Recording | None
 
 
+def bat_velocities(bat_pos: np.ndarray, bat_rot: np.ndarray, h: float) -> np.ndarray:
+    """``[S, 6]``: the bat's velocity over step k that carries it exactly to pose k + 1, linear in world axes,
+    angular in the body's axes (MuJoCo's free joint); at rest after the last step."""
+    velocity = np.zeros((len(bat_pos), 6))
+    velocity[:-1, :3] = np.diff(bat_pos, axis=0) / h
+    velocity[:-1, 3:] = (Rotation.from_matrix(bat_rot[:-1]).inv() * Rotation.from_matrix(bat_rot[1:])).as_rotvec() / h
+    return velocity
+
+
+class StepLog:
+    """The bookkeeping that every engine's drive shares: the per-step record, the first contact, the seat check
+    and the verdict. Per step k an engine calls :meth:`ball` (state k), :meth:`bat_moved` (after stepping),
+    :meth:`touch` (the contacts of state k) and :meth:`done`; then :meth:`outcome`."""
+
+    def __init__(
+        self, contact: ContactConfig, times: np.ndarray, bat_pos: np.ndarray, bat_rot: np.ndarray,
+        bat_vel: np.ndarray, t_end: float, seat: np.ndarray, record: bool,
+    ) -> None:
+        self.contact, self.times, self.bat_pos, self.bat_rot, self.bat_vel = contact, times, bat_pos, bat_rot, bat_vel
+        self.seat, self.record = seat, record
+        self.steps = steps = len(times) - 1
+        self.first: float | None = None
+        self.speed = self.normal_speed = self.off_axis = 0.0
+        self.rec_ball, self.rec_contact = np.empty((steps + 1, 3)), np.zeros(steps + 1, dtype=bool)
+        self.rec_drift, self.rec_turn = np.zeros(steps + 1), np.zeros(steps + 1)
+        self.end_step = int(round((t_end - times[0]) / contact.timestep))
+        self.last, self.seated = steps, True
+        self.velocity = np.zeros(3)
+
+    def ball(self, k: int, position: np.ndarray, velocity: np.ndarray) -> None:
+        """The ball's state k (before the step)."""
+        self.rec_ball[k] = position
+        self.velocity = velocity.copy()
+
+    def bat_moved(self, k: int, position: np.ndarray, quaternion: np.ndarray) -> None:
+        """The simulated bat after step k (quaternion scalar first): how far it is from planned pose k + 1."""
+        self.rec_drift[k + 1] = np.linalg.norm(position - self.bat_pos[k + 1])
+        if self.record:
+            turn = Rotation.from_quat(quaternion, scalar_first=True).inv() * Rotation.from_matrix(self.bat_rot[k + 1])
+            self.rec_turn[k + 1] = turn.magnitude()
+
+    def touch(self, k: int, touching: bool, where: Callable[[], tuple[np.ndarray, np.ndarray]]) -> None:
+        """The contacts of state k; ``where()`` gives the first contact's point and normal (called once)."""
+        self.rec_contact[k] = touching
+        if touching and self.first is None:
+            point, normal = where()
+            bat_pos, bat_vel = self.bat_pos[k], self.bat_vel[k]
+            omega = self.bat_rot[k] @ bat_vel[3:]
+            rel = self.velocity - (bat_vel[:3] + np.cross(omega, point - bat_pos))
+            self.first, self.speed = self.times[k], float(np.linalg.norm(rel))
+            self.normal_speed = float(abs(rel @ normal))
+            r, axis = self.rec_ball[k] - bat_pos, self.bat_rot[k][:, 2]
+            self.off_axis = float(np.linalg.norm(r - (r @ axis) * axis))
+
+    def done(self, k: int) -> bool:
+        """Whether the verdict is known after state k: the ball left the seat after t_end (a recording goes on)."""
+        c = self.contact
+        if self.seated and k >= self.end_step and np.linalg.norm(self.rec_ball[k] - self.seat) > c.seat_tolerance:
+            self.seated = False  # out of the bat after t_end: the verdict is known
+            if not self.record:  # a recording goes on to show where the ball goes
+                self.last = k
+                return True
+        return False
+
+    def outcome(self, ball_velocity: np.ndarray) -> Outcome:
+        """The verdict, given the ball's velocity at the end."""
+        n, last = self.last + 1, self.last
+        rest = float(np.linalg.norm(ball_velocity)) <= self.contact.rest_speed
+        verdict = MISSED if self.first is None else CAUGHT if self.seated and rest else BOUNCED
+        recording = (
+            Recording(
+                self.times[:n], self.rec_ball[:n], self.bat_pos[:n], self.bat_rot[:n], self.rec_contact[:n],
+                self.rec_drift[:n], self.rec_turn[:n],
+            )
+            if self.record else None
+        )
+        offset = float(np.linalg.norm(self.rec_ball[last] - self.seat))
+        return Outcome(
+            verdict, float(self.first or 0.0), self.speed, self.normal_speed, offset, self.off_axis, recording
+        )
+
+
 def drive(
     sim: Simulator, times: np.ndarray, bat_pos: np.ndarray, bat_rot: np.ndarray,
     ball_position: np.ndarray, ball_velocity: np.ndarray, t_end: float, seat: np.ndarray, record: bool = False,
@@ -158,56 +243,25 @@ def drive(
     ``seat_tolerance`` of ``seat`` and it ends slower than ``rest_speed``.
     """
     mj, c = sim.mj, sim.contact
-    h, steps = c.timestep, len(times) - 1
+    steps = len(times) - 1
     bat_qpos = np.concatenate([bat_pos, Rotation.from_matrix(bat_rot).as_quat(scalar_first=True)], axis=1)
-    # the bat's velocity over step k carries it exactly to pose k + 1 (free joint: linear in world axes,
-    # angular in the body's axes); at rest after the last step
-    bat_qvel = np.zeros((steps + 1, 6))
-    bat_qvel[:-1, :3] = np.diff(bat_pos, axis=0) / h
-    bat_qvel[:-1, 3:] = (Rotation.from_matrix(bat_rot[:-1]).inv() * Rotation.from_matrix(bat_rot[1:])).as_rotvec() / h
-
+    bat_qvel = bat_velocities(bat_pos, bat_rot, c.timestep)
+    log = StepLog(c, times, bat_pos, bat_rot, bat_qvel, t_end, seat, record)
     d, m = sim.data, sim.model
     mj.mj_resetData(m, d)
     d.qpos[7:10], d.qpos[10:14] = ball_position, (1.0, 0.0, 0.0, 0.0)
     d.qvel[6:9] = ball_velocity
     d.time = times[0]
-    first, speed, normal_speed, off_axis = None, 0.0, 0.0, 0.0
-    rec_ball, rec_contact = np.empty((steps + 1, 3)), np.zeros(steps + 1, dtype=bool)
-    rec_drift, rec_turn = np.zeros(steps + 1), np.zeros(steps + 1)
-    end_step, last, seated = int(round((t_end - times[0]) / h)), steps, True
     for k in range(steps + 1):
         d.qpos[:7], d.qvel[:6] = bat_qpos[k], bat_qvel[k]
-        rec_ball[k] = d.qpos[7:10]
-        velocity = d.qvel[6:9].copy()
+        log.ball(k, d.qpos[7:10], d.qvel[6:9])
         mj.mj_step(m, d) if k < steps else mj.mj_forward(m, d)  # contacts of state k, then state k + 1
         if k < steps:  # did the bat reach its next pose?
-            rec_drift[k + 1] = np.linalg.norm(d.qpos[:3] - bat_pos[k + 1])
-            if record:
-                q_sim = d.qpos[3:7]
-                turn = Rotation.from_quat(q_sim, scalar_first=True).inv() * Rotation.from_matrix(bat_rot[k + 1])
-                rec_turn[k + 1] = turn.magnitude()
-        rec_contact[k] = d.ncon > 0
-        if rec_contact[k] and first is None:
-            con = d.contact[0]
-            omega = bat_rot[k] @ bat_qvel[k, 3:]
-            rel = velocity - (bat_qvel[k, :3] + np.cross(omega, con.pos - bat_pos[k]))
-            first, speed, normal_speed = times[k], float(np.linalg.norm(rel)), float(abs(rel @ con.frame[:3]))
-            r, axis = rec_ball[k] - bat_pos[k], bat_rot[k][:, 2]
-            off_axis = float(np.linalg.norm(r - (r @ axis) * axis))
-        if seated and k >= end_step and np.linalg.norm(rec_ball[k] - seat) > c.seat_tolerance:
-            seated = False  # out of the bat after t_end: the verdict is known
-            if not record:  # a recording goes on to show where the ball goes
-                last = k
-                break
-    n = last + 1
-    rest = float(np.linalg.norm(d.qvel[6:9])) <= c.rest_speed
-    verdict = MISSED if first is None else CAUGHT if seated and rest else BOUNCED
-    recording = (
-        Recording(times[:n], rec_ball[:n], bat_pos[:n], bat_rot[:n], rec_contact[:n], rec_drift[:n], rec_turn[:n])
-        if record else None
-    )
-    offset = float(np.linalg.norm(rec_ball[last] - seat))
-    return Outcome(verdict, float(first or 0.0), speed, normal_speed, offset, off_axis, recording)
+            log.bat_moved(k, d.qpos[:3], d.qpos[3:7])
+        log.touch(k, d.ncon > 0, lambda: (d.contact[0].pos, d.contact[0].frame[:3]))
+        if log.done(k):
+            break
+    return log.outcome(d.qvel[6:9])
 
 
 def simulate_one(
