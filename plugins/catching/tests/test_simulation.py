@@ -127,8 +127,12 @@ def test_throws_that_cannot_be_served_are_not_simulated(shipped_plan):
     assert sum(result.counts().values()) == 3
 
 
-def test_parallel_simulation_equals_the_serial_one(shipped_plan):
-    serial, parallel = sim_.simulate(shipped_plan), sim_.simulate(shipped_plan, workers=2)
+def test_parallel_simulation_equals_the_serial_one(shipped_plan, monkeypatch):
+    monkeypatch.setattr(sim_, "CHUNK", 1)  # three jobs over two processes: two rounds
+    reports = []
+    serial = sim_.simulate(shipped_plan)
+    parallel = sim_.simulate(shipped_plan, workers=2, progress=lambda done, total: reports.append((done, total)))
+    assert reports == [(2, 3), (3, 3)]
     for f in ("verdict", "touched", "first_contact", "impact_speed", "impact_normal_speed", "final_offset", "contact_offset"):
         np.testing.assert_array_equal(getattr(serial, f), getattr(parallel, f))
 

@@ -76,29 +76,59 @@ def _refine_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-refine", dest="refine", action="store_const", const="none", help="the same as --refine none")
 
 
-def _contact_arguments(p: argparse.ArgumentParser) -> None:
-    from .simulation import ContactConfig
+def _contact_arguments(p: argparse.ArgumentParser, envelope: bool = False) -> None:
+    from .contact import CONES
+    from .simulation import ENGINES, ContactConfig
 
     d = ContactConfig()
-    p.add_argument("--restitution", type=float, default=d.restitution, help=f"ball–bat restitution (default {d.restitution})")
-    p.add_argument("--friction", type=float, default=d.friction, help=f"sliding friction (default {d.friction})")
+    tail = "; given, only this setting is simulated, not the envelope" if envelope else ""
+    p.add_argument("--restitution", type=float, default=None, help=f"ball–bat restitution (default {d.restitution}){tail}")
+    p.add_argument("--friction", type=float, default=None, help=f"sliding friction (default {d.friction}){tail}")
+    p.add_argument("--cone", choices=CONES, default=None, help=f"MuJoCo's friction cone (default {d.cone}){tail}")
+    p.add_argument("--ball-radius", type=float, default=None, metavar="MM",
+                   help=f"the simulated ball's radius in mm (default: the plan's, 40){tail}")
+    p.add_argument("--bat-delay", type=float, default=None, metavar="MS",
+                   help=f"the bat runs its plan this many ms late (< 0: early; default 0){tail}")
+    p.add_argument("--engine", choices=ENGINES, default="mujoco",
+                   help="physics engine: mujoco (default) or drake (hydroelastic; pip install 'bandprec-catching[drake]')")
+
+
+def _cell(args: argparse.Namespace):
+    """The contact setting of the command line (the defaults where a flag is not given)."""
+    from .envelope import Cell
+
+    d = Cell()
+    if args.ball_radius is not None and not 0 < args.ball_radius < 1000:
+        raise ValueError(f"--ball-radius must be a positive number of millimetres, got {args.ball_radius}")
+    return Cell(
+        d.cone if args.cone is None else args.cone,
+        d.restitution if args.restitution is None else args.restitution,
+        d.friction if args.friction is None else args.friction,
+        None if args.ball_radius is None else args.ball_radius * 1e-3,
+        d.bat_delay if args.bat_delay is None else args.bat_delay * 1e-3,
+    )
+
+
+def _single_cell(args: argparse.Namespace) -> bool:
+    """Whether the command line names one contact setting."""
+    return any(getattr(args, k) is not None for k in ("restitution", "friction", "cone", "ball_radius", "bat_delay"))
 
 
 def _contact(args: argparse.Namespace):
-    from .simulation import ContactConfig
-
-    return ContactConfig(restitution=args.restitution, friction=args.friction)
+    return _cell(args).contact()
 
 
 def add_simulate(subparsers: argparse._SubParsersAction) -> None:
     """Add ``simulate`` to the ``bandprec`` command (entry point of the group ``bandprec.commands``)."""
     p = subparsers.add_parser(
-        "simulate", help="physics-check catches in MuJoCo",
+        "simulate", help="physics-check catches over the envelope of contact models",
         description="Plan catches for random throws from the training distribution (or the test grid) and "
-        "simulate the ball–bat contact in MuJoCo; prints the success rate.",
+        "simulate the ball–bat contact in MuJoCo (or Drake), in every cell of the declared envelope of contact "
+        "models (friction cone × restitution × friction, ball radius, bat timing; docs/simulation.md) or in the one "
+        "setting the contact flags name; prints the success rate of the worst cell.",
     )
     p.add_argument("model", nargs="?", help="model file or run directory (default: the shipped model)")
-    p.add_argument("--throws", type=int, default=1000, help="number of throws (default 1000)")
+    p.add_argument("--throws", type=int, default=200, help="number of throws (default 200; the benchmark uses 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random throws (default 0)")
     p.add_argument("--grid", action="store_true", help="every k-th state of the task's test grid instead of random throws")
     _refine_arguments(p)
@@ -106,18 +136,19 @@ def add_simulate(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--html", metavar="DIR", help="write interactive 3-D replays of the first throw of each verdict to DIR "
                    "(throw_0007_caught.html, …); needs pip install 'bandprec[viz]'")
     p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="processes (default: the cores, at most 4)")
-    _contact_arguments(p)
+    _contact_arguments(p, envelope=True)
     p.set_defaults(func=_simulate)
 
 
 def _simulate(args: argparse.Namespace) -> int:
     import json
+    import sys
 
     import torch
 
     from .ball import sample_throws
+    from .envelope import default_envelope, simulate_envelope
     from .planner import Catcher
-    from .simulation import simulate
 
     if args.throws < 1:
         raise ValueError(f"--throws must be a positive number, got {args.throws}")
@@ -128,7 +159,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
         _check_output_dir(args.html, "--html")
         require_meshcat()
-    contact = _contact(args)
+    cells = [_cell(args)] if _single_cell(args) else default_envelope()
     catcher = Catcher.load(args.model)
     if args.grid:
         grid = catcher.task.test_inputs()
@@ -137,20 +168,29 @@ def _simulate(args: argparse.Namespace) -> int:
         throws = sample_throws(args.throws, torch.Generator().manual_seed(args.seed))
     throws = throws.numpy()
     plan = catcher.plan(throws[:, :3], throws[:, 3:], refine=args.refine)
-    result = simulate(plan, contact, workers=args.workers)
-    counts = result.counts()
-    touched = result.touched
-    summary = {
-        "throws": len(throws), **counts, "success_rate": result.success_rate,
-        "impact_speed_mean": float(result.impact_speed[touched].mean()) if touched.any() else 0.0,
-        "impact_normal_speed_mean": float(result.impact_normal_speed[touched].mean()) if touched.any() else 0.0,
-    }
     source = "test-grid states" if args.grid else f"random throws (seed {args.seed})"
-    print(f"{len(throws)} {source}, refinement {args.refine}, "
-          f"restitution {contact.restitution}, friction {contact.friction}")
-    print(f"caught {100 * result.success_rate:.1f} % of {result.served} served throws")
-    for verdict, n in counts.items():
-        print(f"  {verdict:12s} {n}")
+    where = "1 contact setting" if len(cells) == 1 else f"the {len(cells)} cells of the envelope (docs/simulation.md)"
+    print(f"{len(throws)} {source}, refinement {args.refine}, {args.engine}, {where}", flush=True)
+    report = _Progress(sys.stderr)
+    result = simulate_envelope(plan, cells, engine=args.engine, workers=args.workers, progress=report)
+    report.close()
+    if len(cells) > 1:
+        print(result.table())
+    cell, rate = result.worst
+    touched = np.concatenate([r.touched for r in result.results])
+    speeds = np.concatenate([r.impact_speed for r in result.results])[touched]
+    normals = np.concatenate([r.impact_normal_speed for r in result.results])[touched]
+    print(f"caught {100 * rate:.1f} % of {result.results[0].served} served throws in the worst cell ({cell.label})")
+    if len(cells) == 1:
+        for verdict, n in result.results[0].counts().items():
+            print(f"  {verdict:12s} {n}")
+    else:
+        everywhere = result.caught_everywhere()
+        print(f"caught in every cell: {int(everywhere.sum())} of {len(everywhere)} throws; "
+              f"best cell {100 * result.rates.max():.1f} %")
+    summary = {"throws": len(throws), "engine": args.engine, **result.summary(),
+               "impact_speed_mean": float(speeds.mean()) if len(speeds) else 0.0,
+               "impact_normal_speed_mean": float(normals.mean()) if len(normals) else 0.0}
     print(f"impact speed relative to the bat: mean {summary['impact_speed_mean']:.2f} m/s "
           f"(normal component {summary['impact_normal_speed_mean']:.2f} m/s)")
     if args.json:
@@ -159,9 +199,37 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.html:
         from .replay import write_replays
 
-        for path in write_replays(plan, result, args.html, contact):
+        worst = int(np.argmin(result.rates))
+        for path in write_replays(plan, result.results[worst], args.html, cells[worst].contact()):
             print(f"written {path}")
     return 0
+
+
+class _Progress:
+    """Throws simulated so far, on one line of a terminal (else a line per tenth)."""
+
+    def __init__(self, stream) -> None:
+        import time
+
+        self.stream, self.start, self.tty, self.shown = stream, time.monotonic(), stream.isatty(), -1
+
+    def __call__(self, done: int, total: int) -> None:
+        import time
+
+        elapsed = time.monotonic() - self.start
+        tenth = 10 * done // total
+        if not self.tty and tenth == self.shown:
+            return
+        self.shown = tenth
+        left = elapsed * (total - done) / done if done else 0.0
+        text = f"simulated {done}/{total} throws ({100 * done / total:.0f} %), {elapsed:.0f} s, about {left:.0f} s left"
+        self.stream.write(("\r" + text) if self.tty else text + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -194,7 +262,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.plot or args.html:
         from .simulation import simulate
 
-        result = simulate(plan, _contact(args), record=True)
+        cell = _cell(args)
+        result = simulate(plan, cell.contact(), cell.scene(plan.scene), record=True, engine=args.engine)
         recording = result.recordings[0] if result.recordings else None
         if result.touched[0]:
             print(f"simulated: {result.verdict[0]} (first contact at {result.first_contact[0]:.3f} s, "
