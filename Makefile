@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml $(PLUGINS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[dev,viz]' $(foreach p,$(PLUGINS),-e $(dir $(p))) -e 'plugins/catching[sim]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,viz]' $(foreach p,$(PLUGINS),-e $(dir $(p))) -e 'plugins/catching[sim,drake]'
 	touch $(STAMP)
 
 install: $(STAMP)
