@@ -20,7 +20,8 @@ from bandprec.train import build_layer
 
 def norms(run_dir: str, batches: int) -> tuple[float, np.ndarray]:
     config, task, model = load_run(run_dir)
-    task.load_state_dict(load_checkpoint(RunDir(run_dir).checkpoint)["task"])
+    schedule = task.schedule()
+    schedule.load_state_dict(load_checkpoint(RunDir(run_dir).checkpoint)["task"])
     config.workers = 0
     layer = build_layer(task, config)
     gen = torch.Generator().manual_seed(123)
@@ -30,11 +31,11 @@ def norms(run_dir: str, batches: int) -> tuple[float, np.ndarray]:
         traj = model(x)
         q, dyn = layer(traj.q, traj.q_start)
         terms = {**dyn, **task.loss_terms(x, traj, q)}
-        weights = task.weights(0)
+        weights = schedule.weights(1)
         model.zero_grad()
         sum(weights[k] * v.mean() for k, v in terms.items()).backward()
         out.append(float(torch.sqrt(sum((p.grad**2).sum() for p in model.parameters() if p.grad is not None))))
-    return task.blend, np.array(out)
+    return schedule.blend, np.array(out)
 
 
 def main() -> None:

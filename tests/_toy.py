@@ -22,6 +22,25 @@ class ToyNet(nn.Module):
         return Trajectory(self.q0 + 0.01 * self.net(x).view(-1, self.knots, 6), self.q0.expand(len(x), 6))
 
 
+class ToySchedule(bandprec.Schedule):
+    """A weight that grows by 0.5 after every step: schedule state that must survive a resume."""
+
+    def __init__(self):
+        self.blend = 0.0
+
+    def weights(self, step):
+        return {**bandprec.tasks.PAPER_DYNAMICS_WEIGHTS, "position": 10.0 + self.blend}
+
+    def update(self, step, terms):
+        self.blend += 0.5
+
+    def state_dict(self):
+        return {"blend": self.blend}
+
+    def load_state_dict(self, state):
+        self.blend = float(state["blend"])
+
+
 class Toy(Task):
     """Bring the tool to a target at the last knot; schedules a weight to test task state."""
 
@@ -33,7 +52,7 @@ class Toy(Task):
         super().__init__(**options)
         self._robot = bandprec.robots.ur10()
         self.kin = bandprec.Kinematics(self._robot)
-        self.blend = 0.0
+        self.last_schedule: ToySchedule | None = None
 
     @property
     def robot(self):
@@ -55,17 +74,14 @@ class Toy(Task):
         p = self.kin.position(q_out[:, -1], "tool0")
         return {"position": (p - inputs).square().sum(-1)}
 
-    def weights(self, step):
-        return {**bandprec.tasks.PAPER_DYNAMICS_WEIGHTS, "position": 10.0 + self.blend}
+    def schedule(self):
+        self.last_schedule = ToySchedule()  # for tests that look at the run's schedule state
+        return self.last_schedule
 
-    def after_step(self, step, terms, optimizer):
-        self.blend += 0.5  # task state that must survive a resume
-
-    def state_dict(self):
-        return {"blend": self.blend}
-
-    def load_state_dict(self, state):
-        self.blend = float(state["blend"])
+    @property
+    def blend(self) -> float:
+        """The blend of the run's schedule (tests use it to tell the steps apart)."""
+        return self.last_schedule.blend
 
     def test_inputs(self):
         return torch.tensor([[0.8, 0.1, 0.4], [0.82, 0.12, 0.42]], dtype=torch.float64)

@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _toy import Toy
+from _toy import Toy, ToySchedule
 
 import bandprec
 from bandprec import atomic, rundir, runlog
@@ -72,15 +72,15 @@ def _install_hooks() -> None:
     sleep = float(os.environ.get("FAULT_STEP_SLEEP", "0"))
     kill_step = int(os.environ.get("FAULT_KILL_STEP", "0"))
     if sleep or kill_step:
-        after_step = Toy.after_step
+        update = ToySchedule.update
 
-        def hooked(self, step, terms, optimizer):
-            after_step(self, step, terms, optimizer)
+        def hooked(self, step, terms):
+            update(self, step, terms)
             if step == kill_step:
                 _die()
             time.sleep(sleep)
 
-        Toy.after_step = hooked
+        ToySchedule.update = hooked
     spec = os.environ.get("FAULT_KILL_WRITE")
     if spec:
         at, cut = spec.split(":")

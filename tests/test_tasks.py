@@ -6,6 +6,7 @@ import sys
 import textwrap
 
 import pytest
+import torch
 from _toy import Toy
 
 import bandprec
@@ -91,3 +92,37 @@ def test_entry_point_discovery_and_broken_plugin(clean_registry, tmp_path, monke
 
 def test_installed_reaching_plugin_is_discovered():
     assert "reaching" in bandprec.available_tasks()
+
+
+def test_a_task_class_with_the_hooks_the_schedule_replaced_is_refused():
+    with pytest.raises(TypeError, match=r"defines after_step, weights, hooks of an older bandprec.*schedule\(\)"):
+
+        class Old(Toy):
+            def weights(self, step):
+                return {}
+
+            def after_step(self, step, terms, optimizer):
+                pass
+
+
+def test_learning_rate_factors_and_groups_are_checked(tmp_path, monkeypatch):
+    from _toy import ToySchedule
+
+    import bandprec.train as tr
+
+    bandprec.register_task("toy", Toy)
+    config = tr.resolve_config({"task": "toy", "steps": 2})
+    monkeypatch.setattr(Toy, "param_groups", lambda self, model: [{"params": list(model.parameters()), "lr_scale": 2.0}])
+    with pytest.raises(ValueError, match="sets 'lr_scale', which bandprec no longer reads"):
+        tr.train(config, tmp_path / "a", progress=False)
+    monkeypatch.setattr(Toy, "param_groups", lambda self, model: [{"params": list(model.parameters()), "name": "all"}])
+    monkeypatch.setattr(ToySchedule, "lr_factors", lambda self, step: {"al": 0.5})
+    with pytest.raises(ValueError, match=r"factors for \['al'\], which name no parameter group.*\['all'\]"):
+        tr.train(config, tmp_path / "b", progress=False)
+    monkeypatch.setattr(ToySchedule, "lr_factors", lambda self, step: {"all": 0.0})  # the group is held still
+    result = tr.train(config, tmp_path / "c", progress=False)
+    torch.manual_seed(config.seed)
+    initial = Toy().build_model().state_dict()
+    assert all(torch.equal(v, initial[k]) for k, v in result.model.state_dict().items())
+    lrs = [line.split(",")[1] for line in (tmp_path / "c" / "log.csv").read_text().splitlines()[1:]]
+    assert lrs == ["0.0001", "0.0001"]  # the log's lr is the scheduled one, before a group's factor

@@ -9,7 +9,7 @@ import signal
 
 import pytest
 import torch
-from _toy import Toy
+from _toy import Toy, ToySchedule
 
 import bandprec
 from bandprec import train as tr
@@ -42,7 +42,7 @@ def test_resume_equals_uninterrupted_run_bit_for_bit(tmp_path):
     resumed = tr.train(_config(steps=7, checkpoint_every=2), tmp_path / "part", resume=True, progress=False)
     assert resumed.step == 7
     _states_equal(full.model.state_dict(), resumed.model.state_dict())
-    assert resumed.task.blend == full.task.blend == 3.5  # task schedule state survived
+    assert resumed.schedule.blend == full.schedule.blend == 3.5  # task schedule state survived
     assert _log(tmp_path / "full") == _log(tmp_path / "part")
     final = tr.load_checkpoint(tmp_path / "part" / "model.pt")
     _states_equal(final["model"], full.model.state_dict())
@@ -90,14 +90,14 @@ def test_crash_between_write_and_rename_keeps_previous_checkpoint(tmp_path, monk
 
 
 def test_sigint_stops_after_the_step_and_checkpoints(tmp_path, monkeypatch):
-    original = Toy.after_step
+    original = ToySchedule.update
 
-    def after_step(self, step, terms, optimizer):
-        original(self, step, terms, optimizer)
+    def update(self, step, terms):
+        original(self, step, terms)
         if step == 3:
             os.kill(os.getpid(), signal.SIGINT)
 
-    monkeypatch.setattr(Toy, "after_step", after_step)
+    monkeypatch.setattr(ToySchedule, "update", update)
     result = tr.train(_config(steps=10, checkpoint_every=100), tmp_path / "run", progress=False)
     assert result.interrupted and result.step == 3
     assert tr.load_checkpoint(tmp_path / "run" / "checkpoint.pt")["step"] == 3
@@ -241,4 +241,4 @@ def test_the_progress_bar_shows_the_terms_with_their_units():
 
     row = {"step": 3, "lr": 1e-3, "torque": 9.5, "position": 1.25e-3, "w_position": 1e3, "x_q0_0": 0.1, "time": 2.0}
     assert _postfix(row, Catching.term_units) == "torque=9.5 position=0.00125 m²"
-    assert set(Catching.term_units) <= set(Catching().weights(0))  # units only for terms the task has
+    assert set(Catching.term_units) <= set(Catching().schedule().weights(1))  # units only for terms the task has

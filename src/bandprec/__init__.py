@@ -14,7 +14,7 @@ import sys as _sys
 if "torch" not in _sys.modules and "pinocchio" not in _sys.modules:
     _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from . import band, dynamics, errors, metrics, robots, stencil, tasks, workers
+from . import band, dynamics, errors, metrics, robots, schedule, stencil, tasks, workers
 from .band import NotPositiveDefiniteError
 from .errors import BandprecError, CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError
 from .kinematics import Kinematics
@@ -30,6 +30,7 @@ from .residuals import (
     default_residuals,
 )
 from .robot import Robot
+from .schedule import Schedule
 from .solver import Solution, solve
 from .task_terms import FrameAxis, FramePosition, FrameVelocity
 from .tasks import Task, Trajectory, available_tasks, load_task, register_task
@@ -53,6 +54,7 @@ __all__ = [
     "ResidualContext",
     "Robot",
     "RowScaled",
+    "Schedule",
     "Solution",
     "StartGradient",
     "Task",
@@ -72,6 +74,7 @@ __all__ = [
     "metrics",
     "register_task",
     "robots",
+    "schedule",
     "solve",
     "stencil",
     "tasks",

@@ -24,10 +24,13 @@ from torch import nn
 from .errors import ConfigError
 from .residuals import Residual
 from .robot import Robot
+from .schedule import Schedule
 
 __all__ = [
     "ENTRY_POINT_GROUP",
+    "PAPER_DYNAMICS_WEIGHTS",
     "Option",
+    "Schedule",
     "Task",
     "TaskFactory",
     "Trajectory",
@@ -207,9 +210,9 @@ class Task(ABC):
     """A learning task: subclass it and register the subclass (or a factory) under a name.
 
     The trainer calls, per step: :meth:`sample`, the model, the dynamics layer on
-    ``(q, q_start)``, :meth:`loss_terms` on its ``q_out``, and weights every term with
-    :meth:`weights`; the total is Σ weight·term.mean(). After the optimizer step it
-    calls :meth:`after_step` (schedules). Options come from the run's config.
+    ``(q, q_start)``, :meth:`loss_terms` on its ``q_out``, and weights every term with the
+    weights of the run's :meth:`schedule`; the total is Σ weight·term.mean(). After the
+    optimizer step it updates the schedule. Options come from the run's config.
     """
 
     #: One line for ``bandprec tasks``.
@@ -273,13 +276,13 @@ class Task(ABC):
         """Metrics of a trained model on ``inputs`` (e.g. :meth:`test_inputs`)."""
 
     # -- schedules and optimizer groups (optional) -------------------------------------
-    def weights(self, step: int) -> dict[str, float]:
-        """Weight of every term (dynamics and task) at ``step``; every term needs one.
+    def schedule(self) -> Schedule:
+        """A fresh :class:`~bandprec.schedule.Schedule` for a run: the weight of every term (dynamics and task)
+        and the learning-rate factors of the parameter groups, per step; the trainer checkpoints its state.
 
-        The default gives only the paper's dynamics weights (Sec. 5.4): a task with loss
-        terms must override it.
+        The default gives only the paper's dynamics weights (Sec. 5.4): a task with loss terms must override it.
         """
-        return dict(PAPER_DYNAMICS_WEIGHTS)
+        return Schedule(PAPER_DYNAMICS_WEIGHTS)
 
     def residuals(self) -> list[Residual] | None:
         """The dynamics layer's residual terms; ``None`` (default): the paper's three (eqs. 7, 9, 10)."""
@@ -288,26 +291,30 @@ class Task(ABC):
     def task_residuals(self) -> list[Residual]:
         """Task-loss terms in residual form to add to the layer (e.g. :class:`bandprec.FramePosition`
         with ``gradient=False``: the curvature of a task term in H). They read ``trajectory.extras``
-        as their data; every one needs a weight in :meth:`weights`. Default: none."""
+        as their data; every one needs a weight in the schedule's weights. Default: none."""
         return []
 
     def param_groups(self, model: nn.Module) -> list[dict[str, Any]]:
-        """Optimizer parameter groups; a group's ``lr_scale`` multiplies the trainer's learning rate."""
+        """Optimizer parameter groups; a group's ``"name"`` is what the schedule's ``lr_factors`` refer to."""
         return [{"params": list(model.parameters())}]
-
-    def after_step(self, step: int, terms: Mapping[str, float], optimizer: torch.optim.Optimizer) -> None:
-        """Called after each optimizer step with the batch means of all terms (e.g. to blend weights)."""
 
     def log_values(self, model: nn.Module) -> dict[str, float]:
         """Extra numbers to log after each step (e.g. a learned parameter), as columns ``x_<key>``; default none."""
         return {}
 
-    def state_dict(self) -> dict[str, Any]:
-        """Schedule state to checkpoint (plain Python numbers, lists and dicts)."""
-        return {}
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        removed = sorted(set(REMOVED_HOOKS) & set(vars(cls)))
+        if removed:
+            raise TypeError(
+                f"task class {cls.__name__} defines {', '.join(removed)}, hooks of an older bandprec that the trainer "
+                "no longer calls: return a bandprec.Schedule from schedule() instead (its weights(step), "
+                "lr_factors(step), update(step, terms), state_dict(); docs/plugins.md, 'Schedules')"
+            )
 
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore :meth:`state_dict`."""
+
+#: Task hooks replaced by :meth:`Task.schedule` (a class defining one is refused rather than silently ignored).
+REMOVED_HOOKS = ("weights", "after_step", "state_dict", "load_state_dict")
 
 
 TaskFactory = Callable[..., Task]

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import collections
 import copy
-import json
 import math
 import os
 import shlex
@@ -28,19 +27,18 @@ import torch
 from torch import nn
 
 from .band import NotPositiveDefiniteError
-from .config import TrainConfig, _plain, build_layer, load_config, resolve_config
+from .config import TrainConfig, build_layer, load_config, resolve_config
 from .errors import CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError  # noqa: F401 (old home)
 from .layer import DynamicsLayer
+from .resume import RESUME_MAY_CHANGE, prepare_run_dir, resume_changes, show  # noqa: F401
 from .rundir import (  # CHECKSUM, FINAL_MODEL, LOG: names this module held before the split
     CHECKPOINT,
     CHECKSUM,  # noqa: F401
-    CONFIG,
     FINAL_MODEL,  # noqa: F401
     FORMAT,
     LOG,  # noqa: F401
     RunDir,
     _first_non_finite,
-    _RunConfig,
     load_checkpoint,
     load_run,
     read_run_config,
@@ -48,6 +46,7 @@ from .rundir import (  # CHECKSUM, FINAL_MODEL, LOG: names this module held befo
     write_run_config,
 )
 from .runlog import RunLog
+from .schedule import Schedule, check_lr_factors
 from .tasks import Task, load_task
 
 __all__ = [
@@ -68,11 +67,6 @@ __all__ = [
 BLOWUP_FACTOR = 1e3
 BLOWUP_WINDOW = 100
 
-#: The config fields a resume may change (each change is recorded under ``changes`` in ``config.json``);
-#: any other difference would make another experiment.
-RESUME_MAY_CHANGE = ("steps", "lr", "lr_decay", "lr_decay_every")
-
-
 @dataclass
 class RunResult:
     """What :func:`train` returns."""
@@ -81,15 +75,24 @@ class RunResult:
     task: Task
     model: nn.Module
     step: int
+    #: the run's schedule (``task.schedule()``), in its state after the last step
+    schedule: Schedule | None = None
     interrupted: bool = False
     #: the config changes this resume made: ``{"step", "key", "old", "new"}`` each (also in ``config.json``)
     changes: list[dict[str, Any]] = field(default_factory=list)
 
 
 def _make_optimizer(config: TrainConfig, groups: list[dict[str, Any]]) -> torch.optim.Optimizer:
+    names = [g["name"] for g in groups if "name" in g]
+    if len(set(names)) < len(names):
+        raise ValueError(f"task {config.task!r}: its parameter groups' names repeat: {names}")
+    if any("lr_scale" in g for g in groups):
+        raise ValueError(
+            f"task {config.task!r}: a parameter group sets 'lr_scale', which bandprec no longer reads: name the group "
+            "and return its factor from the schedule's lr_factors(step) (docs/plugins.md, 'Schedules')"
+        )
     for g in groups:
-        g.setdefault("lr_scale", 1.0)
-        g["lr"] = config.lr * g["lr_scale"]
+        g["lr"] = config.lr
     cls = getattr(torch.optim, config.optimizer)
     try:
         return cls(groups, **config.optimizer_options)
@@ -98,6 +101,7 @@ def _make_optimizer(config: TrainConfig, groups: list[dict[str, Any]]) -> torch.
 
 
 def _lr_factor(config: TrainConfig, step: int) -> float:
+    """The learning-rate schedule's factor for the step after ``step`` steps (step ``step + 1``)."""
     if config.lr_schedule == "step":
         return config.lr_decay ** (step // config.lr_decay_every)
     if config.lr_schedule == "cosine":
@@ -131,61 +135,6 @@ class _StopRequest:
                 signal.signal(sig, old)
 
 
-
-def _show(value: Any) -> str:
-    return json.dumps(value)
-
-
-def _check_resume(run_dir: Path, config: TrainConfig, task: Task) -> _RunConfig:
-    """Check that ``config`` may resume the run in ``run_dir``; returns the run's config and its changes."""
-    if not RunDir(run_dir).config.is_file():
-        raise CheckpointError(f"{run_dir} holds no run to resume (no {CONFIG})")
-    saved, history = read_run_config(run_dir)
-    mine = config.to_dict()
-    # a run of an older version recorded only the options it set: compare with the defaults filled in
-    saved["task_options"] = _plain({**task.default_options, **saved.get("task_options", {})})
-    mine["task_options"] = _plain({**task.default_options, **mine["task_options"]})
-    differ = sorted(k for k in mine if k not in RESUME_MAY_CHANGE and saved.get(k) != mine[k])
-    if differ:
-        raise CheckpointError(
-            f"the config differs from the run's in {differ}; on resume only {', '.join(RESUME_MAY_CHANGE)} may "
-            "change (any other change makes another experiment: train a new run with another --out)"
-        )
-    if config.lr_schedule == "cosine" and saved.get("steps") != config.steps:
-        raise CheckpointError(
-            f"the run's cosine schedule spans its {saved.get('steps')} steps; with --steps {config.steps} the "
-            "learning rate would jump to another curve. Resume with the run's steps, or train a new run"
-        )
-    return saved, history
-
-
-def _prepare_run_dir(
-    run_dir: Path, config: TrainConfig, task: Task, resume: bool
-) -> tuple[dict[str, Any] | None, _RunConfig | None]:
-    """Create the run directory, or check it for a resume; returns the checkpoint to resume from and, on a
-    resume, the run's saved config and changes."""
-    files = RunDir(run_dir)
-    ckpt_path = files.checkpoint
-    if resume:
-        saved = _check_resume(run_dir, config, task)
-        return (load_checkpoint(ckpt_path) if ckpt_path.exists() else None), saved
-    if ckpt_path.exists() or files.model.exists():
-        raise CheckpointError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return None, None
-
-
-def _resume_changes(saved: dict[str, Any], config: TrainConfig, step: int) -> list[dict[str, Any]]:
-    """The allowed fields that this resume changes, in the config's field order, as applied at ``step``."""
-    mine = config.to_dict()
-    return [
-        {"step": step, "key": k, "old": saved.get(k), "new": mine[k]}
-        for k in mine
-        if k in RESUME_MAY_CHANGE and saved.get(k) != mine[k]
-    ]
-
-
-
 class _Diverged(FloatingPointError):
     """A step found the loss diverged (before updating the weights); :func:`train` adds how to resume."""
 
@@ -211,11 +160,13 @@ def train(
     run_dir = Path(run_dir)
     files = RunDir(run_dir)
     task = load_task(config.task, **config.task_options)
-    checkpoint, saved = _prepare_run_dir(run_dir, config, task, resume)
+    checkpoint, saved = prepare_run_dir(run_dir, config, task, resume)
 
     torch.manual_seed(config.seed)
     model = task.build_model()
     optimizer = _make_optimizer(config, task.param_groups(model))
+    schedule = task.schedule()
+    group_names = {g["name"] for g in optimizer.param_groups if "name" in g}
     generator = torch.Generator().manual_seed(config.seed)
     start = 0
     if checkpoint is not None:
@@ -223,15 +174,17 @@ def train(
             model.load_state_dict(checkpoint["model"])
             optimizer.load_state_dict(checkpoint["optimizer"])
             generator.set_state(checkpoint["generator"])
-            task.load_state_dict(checkpoint["task"])
+            for g in optimizer.param_groups:  # a checkpoint of an older version: its groups carried lr_scale
+                g.pop("lr_scale", None)
+            schedule.load_state_dict(checkpoint["task"])
             start = int(checkpoint["step"])
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
             raise CheckpointError(f"the checkpoint in {run_dir} does not fit this task's model: {exc}") from None
     # config.json only now, once the checkpoint fits: a refused resume leaves the run as it was
-    changes = _resume_changes(saved[0], config, start) if saved is not None else []
+    changes = resume_changes(saved[0], config, start) if saved is not None else []
     write_run_config(run_dir, config, (saved[1] if saved is not None else []) + changes)
     for c in changes:
-        print(f"{run_dir}: resumed at step {c['step']}: {c['key']} {_show(c['old'])} → {_show(c['new'])}", flush=True)
+        print(f"{run_dir}: resumed at step {c['step']}: {c['key']} {show(c['old'])} → {show(c['new'])}", flush=True)
     layer = build_layer(task, config)
 
     def state(step: int) -> dict[str, Any]:
@@ -242,7 +195,7 @@ def train(
             "model": copy.deepcopy(model.state_dict()),
             "optimizer": copy.deepcopy(optimizer.state_dict()),
             "generator": generator.get_state(),
-            "task": copy.deepcopy(task.state_dict()),
+            "task": copy.deepcopy(schedule.state_dict()),  # the schedule's state (the key of older versions)
         }
 
     saved_step = start if checkpoint is not None else None  # the step of the checkpoint on disk
@@ -279,17 +232,20 @@ def train(
         with stop.installed():
             while step < config.steps and not stop.requested:
                 factor = _lr_factor(config, step)
+                lr_factors = schedule.lr_factors(step + 1)
+                check_lr_factors(lr_factors, group_names, config.task)
                 for g in optimizer.param_groups:
-                    g["lr"] = config.lr * factor * g.get("lr_scale", 1.0)
+                    g["lr"] = config.lr * factor * lr_factors.get(g.get("name"), 1.0)
                 try:
-                    row = _train_step(task, model, layer, optimizer, generator, config, step, recent)
+                    row = _train_step(task, schedule.weights(step + 1), model, layer, optimizer, generator, config,
+                                      step, recent)
                 except _Diverged as exc:
                     raise diverged(str(exc)) from None
                 if pending is not None:
                     write(pending)
                     pending = None
                 step += 1
-                task.after_step(step, row, optimizer)
+                schedule.update(step, row)
                 extra = {f"x_{k}": float(v) for k, v in task.log_values(model).items()}
                 row = {"step": step, "lr": config.lr * factor, **row, **extra, "time": time.perf_counter() - t0}
                 log.write(row)
@@ -313,7 +269,7 @@ def train(
         save_atomic(
             {"format": FORMAT, "step": step, "task": config.task, "model": model.state_dict()}, files.model
         )
-    return RunResult(run_dir, task, model, step, interrupted=stop.requested, changes=changes)
+    return RunResult(run_dir, task, model, step, schedule, interrupted=stop.requested, changes=changes)
 
 
 def _check_blowup(recent: collections.deque[float], total: float, step: int) -> None:
@@ -328,6 +284,7 @@ def _check_blowup(recent: collections.deque[float], total: float, step: int) -> 
 
 def _train_step(
     task: Task,
+    weights: Mapping[str, float],
     model: nn.Module,
     layer: DynamicsLayer,
     optimizer: torch.optim.Optimizer,
@@ -336,7 +293,8 @@ def _train_step(
     step: int,
     recent: collections.deque[float],
 ) -> dict[str, float]:
-    """One optimizer step; raises :class:`_Diverged`, before touching the weights, where the loss diverged."""
+    """One optimizer step (step ``step + 1``) with the terms' ``weights``; raises :class:`_Diverged`, before
+    touching the model's weights, where the loss diverged."""
     inputs = task.sample(config.batch_size, generator)
     trajectory = model(inputs)
     if not (torch.isfinite(trajectory.q).all() and torch.isfinite(trajectory.q_start).all()):
@@ -346,7 +304,6 @@ def _train_step(
     except FloatingPointError as exc:  # finite, but so far out that the dynamics overflow
         raise _Diverged(f"training diverged at step {step + 1}: {exc}") from None
     terms = {**dyn, **task.loss_terms(inputs, trajectory, q_out)}
-    weights = task.weights(step)
     missing = set(terms) - set(weights)
     if missing:
         raise ValueError(f"task {config.task!r} gives no weight for the terms {sorted(missing)}")

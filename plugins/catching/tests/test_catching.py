@@ -171,25 +171,28 @@ def test_blending_schedule_and_catch_time_learning_rate():
     task = Catching(knots=8, learn_start=True)
     model = task.build_model()
     groups = task.param_groups(model)
-    opt = torch.optim.SGD(groups, lr=1.0)
-    by_name = {g["name"]: g for g in opt.param_groups}
-    assert [g["params"] for g in groups if g["name"] == "start"] == [[model.q0]] and by_name["start"]["lr_scale"] == 1.0
-    assert task.weights(0)["velocity"] == 0.0 and by_name["catch_time"]["lr_scale"] == 0.0
-    task.after_step(1, {"position": 0.01}, opt)  # not yet close enough
-    assert task.blend == 0.0
+    assert [g["params"] for g in groups if g["name"] == "start"] == [[model.q0]]
+    schedule = task.schedule()
+    assert schedule.weights(1)["velocity"] == 0.0 and schedule.lr_factors(1) == {"catch_time": 0.0, "start": 1.0}
+    schedule.update(1, {"position": 0.01})  # not yet close enough
+    assert schedule.blend == 0.0
     for step in range(3):
-        task.after_step(step + 2, {"position": 0.001}, opt)
-    assert task.blend == pytest.approx(0.03)
-    assert task.weights(5)["velocity"] == task.weights(5)["balance"] == pytest.approx(0.03)
-    assert by_name["catch_time"]["lr_scale"] == pytest.approx(0.003)
-    task.blend = 9.995
-    task.after_step(10, {"position": 0.0}, opt)
-    assert task.blend == 10.0  # capped at α_max
+        schedule.update(step + 2, {"position": 0.001})
+    assert schedule.blend == pytest.approx(0.03)
+    assert schedule.weights(5)["velocity"] == schedule.weights(5)["balance"] == pytest.approx(0.03)
+    assert schedule.lr_factors(5)["catch_time"] == pytest.approx(0.003)
+    schedule.blend = 9.995
+    schedule.update(10, {"position": 0.0})
+    assert schedule.blend == 10.0  # capped at α_max
+    restored = task.schedule()
+    restored.load_state_dict(schedule.state_dict())
+    assert restored.blend == 10.0 and task.schedule().blend == 0.0  # each run's schedule starts afresh
     assert task.test_weights()["velocity"] == task.test_weights()["balance"] == 10.0
     slow = Catching(knots=8, learn_start=True, start_lr_scale=0.1)
-    assert {g["name"]: g.get("lr_scale") for g in slow.param_groups(slow.build_model())}["start"] == 0.1
+    assert slow.schedule().lr_factors(1)["start"] == 0.1
     fixed = Catching(knots=8)  # the default keeps START: no start group
     assert [g["name"] for g in fixed.param_groups(fixed.build_model())] == ["trajectory", "catch_time"]
+    assert set(fixed.schedule().lr_factors(1)) == {"catch_time"}
     with pytest.raises(ValueError, match="start_lr_scale"):
         Catching(knots=8, start_lr_scale=-1)
 

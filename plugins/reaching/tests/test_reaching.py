@@ -56,7 +56,7 @@ def test_loss_terms_and_weights():
     assert set(terms) == {"position", "orientation"} and terms["position"].shape == (2,)
     pos = task.kinematics.position(traj.q[:, 4:], "tool0")  # knots 5..10
     torch.testing.assert_close(terms["position"], (pos - inputs[:, None, :3]).square().sum(-1).mean(1))
-    assert set(task.weights(0)) == {"torque", "torque_limit", "velocity_limit", "position", "orientation",
+    assert set(task.schedule().weights(1)) == {"torque", "torque_limit", "velocity_limit", "position", "orientation",
                                     "position_curvature"}
     assert task.task_residuals() == []  # the curvature twin stands for the last knot only (reach_time None)
     twin, = Reaching(knots=10, reach_time=None).task_residuals()

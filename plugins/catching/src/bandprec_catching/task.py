@@ -20,7 +20,7 @@ from .geometry import CatchGeometry
 from .networks import CatchingModel
 from .scene import BALL_FRAME, SceneConfig, robot
 
-__all__ = ["CURVATURE", "MAX_KNOTS", "START", "Catching"]
+__all__ = ["CURVATURE", "MAX_KNOTS", "START", "Catching", "CatchingSchedule"]
 
 #: The loss terms whose curvature the layer's H holds (``task_curvature``), and the names of their twins.
 CURVATURE = {"position": "position_curvature", "velocity": "velocity_curvature", "rotation": "rotation_curvature"}
@@ -60,6 +60,38 @@ _SCENE = {
 def _scene_config(options: Mapping[str, Any]) -> SceneConfig:
     """The scene of the ``scene`` option (its keys are checked by the schema)."""
     return SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in options.items()})
+
+
+class CatchingSchedule(bandprec.Schedule):
+    """Sec. 5.4's blending (erratum in docs/design.md): α_ṗ = α_b start at 0 and grow by ``blend_step`` after
+    each step whose L_p < ``blend_threshold``, up to ``blend_max``; the catch-time network's learning rate
+    follows (factor blend / blend_max), the learnable start's is ``start_lr_scale``. Its state: the blend."""
+
+    def __init__(self, options: Mapping[str, Any]) -> None:
+        self.options = options
+        self.blend = 0.0
+
+    def weights(self, step: int) -> dict[str, float]:
+        w = {**PAPER_DYNAMICS_WEIGHTS, **{k: float(v) for k, v in self.options["weights"].items()}}
+        w["velocity"] = w["balance"] = self.blend
+        w.update({twin: w[term] for term, twin in CURVATURE.items()})
+        return w
+
+    def lr_factors(self, step: int) -> dict[str, float]:
+        factors = {"catch_time": self.blend / float(self.options["blend_max"])}
+        if self.options["learn_start"]:
+            factors["start"] = float(self.options["start_lr_scale"])
+        return factors
+
+    def update(self, step: int, terms: Mapping[str, float]) -> None:
+        if terms["position"] < float(self.options["blend_threshold"]):
+            self.blend = min(float(self.options["blend_max"]), self.blend + float(self.options["blend_step"]))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"blend": self.blend}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.blend = float(state.get("blend", 0.0))
 
 
 class Catching(Task):
@@ -143,7 +175,6 @@ class Catching(Task):
             self.clearance_frames = [self.kinematics.frame_id(f) for f in self.options["mount_clearance"]["frames"]]
         except ValueError as exc:
             raise ValueError(f"task Catching: mount_clearance.frames: {exc}") from None
-        self.blend = 0.0
 
     @property
     def robot(self) -> bandprec.Robot:
@@ -206,50 +237,34 @@ class Catching(Task):
             bandprec.FrameAxis(BALL_FRAME, name=CURVATURE["rotation"], target="v_catch", target_scale=-1.0, **common),
         ]
 
-    def weights(self, step: int) -> dict[str, float]:
-        w = {**PAPER_DYNAMICS_WEIGHTS, **{k: float(v) for k, v in self.options["weights"].items()}}
-        w["velocity"] = w["balance"] = self.blend
-        w.update({twin: w[term] for term, twin in CURVATURE.items()})
-        return w
+    def schedule(self) -> CatchingSchedule:
+        """The blending of Sec. 5.4 and the groups' learning-rate factors (:class:`CatchingSchedule`)."""
+        return CatchingSchedule(self.options)
 
     def test_weights(self) -> dict[str, float]:
         """The weights of the reported test loss: α_ṗ = α_b = 10 (Sec. 5.5)."""
-        w = self.weights(0)
+        w = self.schedule().weights(1)
         w["velocity"] = w["balance"] = 10.0
         w.update({twin: w[term] for term, twin in CURVATURE.items()})
         return w
 
     def param_groups(self, model: nn.Module) -> list[dict[str, Any]]:
         """The trajectory network, the learnable start configuration (``start_lr_scale``) and the
-        catch-time network (held back by :meth:`after_step`)."""
+        catch-time network (held back by the schedule, :class:`CatchingSchedule`)."""
         timing = list(model.catch_time.parameters())
         start = [model.q0] if isinstance(model.q0, nn.Parameter) else []
         ids = {id(p) for p in timing + start}
         rest = [p for p in model.parameters() if id(p) not in ids]
         groups = [{"params": rest, "name": "trajectory"}]
         if start:
-            groups.append({"params": start, "name": "start", "lr_scale": float(self.options["start_lr_scale"])})
-        return groups + [{"params": timing, "name": "catch_time", "lr_scale": 0.0}]
-
-    def after_step(self, step: int, terms: Mapping[str, float], optimizer: torch.optim.Optimizer) -> None:
-        """Blend α_ṗ and α_b in (Sec. 5.4, erratum in docs/design.md); the catch-time net's lr follows."""
-        if terms["position"] < float(self.options["blend_threshold"]):
-            self.blend = min(float(self.options["blend_max"]), self.blend + float(self.options["blend_step"]))
-        for group in optimizer.param_groups:
-            if group.get("name") == "catch_time":
-                group["lr_scale"] = self.blend / float(self.options["blend_max"])
+            groups.append({"params": start, "name": "start"})
+        return groups + [{"params": timing, "name": "catch_time"}]
 
     def log_values(self, model: nn.Module) -> dict[str, float]:
         """The learned start configuration (``q0_0`` … ``q0_5``, rad), to follow its drift."""
         if not isinstance(model.q0, nn.Parameter):
             return {}
         return {f"q0_{j}": float(v) for j, v in enumerate(model.q0.detach())}
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"blend": self.blend}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        self.blend = float(state.get("blend", 0.0))
 
     def test_inputs(self) -> torch.Tensor:
         """A regular grid over the 6-D box of target states, traced back 1 s (``test_grid`` points per axis)."""

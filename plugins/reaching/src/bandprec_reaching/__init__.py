@@ -203,13 +203,14 @@ class Reaching(Task):
             gradient=False,
         )]
 
-    def weights(self, step: int) -> dict[str, float]:
+    def schedule(self) -> bandprec.Schedule:
+        """Constant weights: the dynamics weights, the position's (and its curvature twin's), the orientation's."""
         w = {k: float(v) for k, v in self.options["dynamics_weights"].items()}
         w["position"] = float(self.options["position_weight"])
         w["position_curvature"] = w["position"]
         if self.options["orientation"]:
             w["orientation"] = float(self.options["orientation_weight"])
-        return w
+        return bandprec.Schedule(w)
 
     def test_inputs(self) -> torch.Tensor:
         n = int(self.options["test_grid"])
