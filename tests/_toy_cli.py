@@ -6,6 +6,7 @@ Hooks, from the environment (all optional):
 * ``FAULT_READY=PATH``: create PATH once the imports are done, just before the command starts;
 * ``FAULT_STEP_SLEEP=SECONDS``: sleep after every step, so that a kill from outside lands in the middle of a run;
 * ``FAULT_KILL_STEP=S``: SIGKILL this process right after step S (its checkpoint due, its log row not yet written);
+* ``FAULT_RANK_ERROR=R:S``: rank R (of ``--nproc``) raises a RuntimeError right after step S;
 * ``FAULT_KILL_WRITE=N:CUT``: SIGKILL this process in the middle of its N-th write to a run file (a log row, a
   temporary checkpoint, model or config file): a part of the data reaches the file, as where a buffer was
   flushed in part, the rest never does; CUT is the part, a fraction (``0.25``) or a number of bytes (``b3``).
@@ -71,13 +72,16 @@ class _KillingFile:
 def _install_hooks() -> None:
     sleep = float(os.environ.get("FAULT_STEP_SLEEP", "0"))
     kill_step = int(os.environ.get("FAULT_KILL_STEP", "0"))
-    if sleep or kill_step:
+    rank, _, error_step = os.environ.get("FAULT_RANK_ERROR", "").partition(":")
+    if sleep or kill_step or rank:
         update = ToySchedule.update
 
         def hooked(self, step, terms):
             update(self, step, terms)
             if step == kill_step:
                 _die()
+            if rank and os.environ.get("RANK") == rank and step == int(error_step):
+                raise RuntimeError(f"injected failure at step {step}")
             time.sleep(sleep)
 
         ToySchedule.update = hooked

@@ -13,6 +13,7 @@ line ``bandprec: error: …`` with exit code 2; anything else is an internal err
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.metadata
 import json
 import os
@@ -53,9 +54,16 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from .config import TrainConfig, load_config, resolve_config
+    from .distributed import process_group, rank_environment
+    from .launch import launch, launched
     from .rundir import RunDir, read_run_config
     from .train import train
 
+    env = rank_environment()
+    if args.nproc is not None and args.nproc < 1:
+        raise CommandError(f"--nproc must be a positive number of processes, got {args.nproc}")
+    if args.nproc is not None and env is not None and not launched():
+        raise CommandError("--nproc starts the ranks itself; under torchrun leave it out (torchrun's --nproc-per-node)")
     run_dir = _path(args.out, "--out") or Path("runs") / args.task
     config_file = _path(args.config, "--config")
     data: dict = load_config(config_file) if config_file is not None else {}
@@ -71,11 +79,29 @@ def _cmd_train(args: argparse.Namespace) -> int:
         saved, _changes = read_run_config(run_dir)  # the run's config; the flags change it (checked by train)
         data = {**saved, **{k: v for k, v in data.items() if k != "task"}}
     config: TrainConfig = resolve_config(data)
-    result = train(config, run_dir, resume=args.resume, progress=not args.quiet)
+    if args.nproc is not None and args.nproc > 1 and not launched():  # checked here, then run by every rank
+        return launch(args.nproc, args.argv)
+    with process_group() as ranks:
+        result = train(config, run_dir, resume=args.resume, progress=not args.quiet)
+    if not ranks.lead:
+        return 130 if result.interrupted else 0
     if result.interrupted:
-        print(f"stopped at step {result.step}; continue with: bandprec train {args.task} --out {run_dir} --resume")
+        more = f" --nproc {ranks.world}" if ranks.world > 1 else ""
+        print(f"stopped at step {result.step}; continue with: bandprec train {args.task} --out {run_dir} --resume{more}")
         return 130
     print(f"trained {config.task} for {result.step} steps; run directory: {run_dir}")
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import load_grid, sweep
+
+    if args.nproc < 1:
+        raise CommandError(f"--nproc must be a positive number of runs, got {args.nproc}")
+    out = _path(args.out, "--out") or Path("runs") / f"sweep-{args.task}"
+    base, grid = load_grid(_path(args.config, "--config"))
+    table = sweep(args.task, base, grid, out, nproc=args.nproc, evaluate=not args.no_eval)
+    print(f"written {table} and {table.with_suffix('.md')}")
     return 0
 
 
@@ -131,9 +157,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr-decay", type=float, help="step schedule: the factor per --lr-decay-every steps (may change on resume)")
     p.add_argument("--lr-decay-every", type=int, help="step schedule: steps between decays (may change on resume)")
     p.add_argument("--workers", type=int, help="helper processes for the dynamics backward (default: 1 on ≥ 2 cores)")
+    p.add_argument("--nproc", type=int, metavar="N",
+                   help="data-parallel ranks on this machine, each computing a slice of the batch (torch's elastic "
+                   "launcher, gloo; replaces --workers; several machines: torchrun, docs/training.md)")
     p.add_argument("--no-precondition", action="store_true", help="plain gradient instead of H⁻¹g (for comparison)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser(
+        "sweep", help="train a grid of configs as parallel runs",
+        description="Train every combination of a grid of configs, N runs at a time (one process each), and write "
+        "one comparison table, OUT/sweep.csv and OUT/sweep.md (docs/training.md, 'Sweeps').",
+    )
+    p.add_argument("task", help="task name (see: bandprec tasks)")
+    p.add_argument("--config", required=True, help='grid file (JSON or TOML): {"base": {...}, "grid": {"lr": [...], ...}}')
+    p.add_argument("--nproc", type=int, default=1, metavar="N", help="runs at a time (default 1)")
+    p.add_argument("--out", help="sweep directory: one run directory per combination, and the table (default: runs/sweep-TASK)")
+    p.add_argument("--no-eval", action="store_true", help="leave the test-set metrics out of the table")
+    p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("eval", help="evaluate a trained run", description="Print a run's test-set metrics; writes eval.json.")
     p.add_argument("run_dir", help="run directory written by bandprec train")
@@ -233,27 +274,61 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("bandprec: interrupted", file=sys.stderr)
         return 130
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         code = int(args.func(args) or 0)
         sys.stdout.flush()  # here, not at exit: a closed pipe then raises where it is handled
-        return code
+        return _rank_exit(code)
     except BrokenPipeError:  # the reader of our output went away (`bandprec eval … | head`): not an error
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes stdout at exit
         return 0
     except KeyboardInterrupt:
-        print("bandprec: interrupted", file=sys.stderr)
+        if os.environ.get("RANK", "0") == "0":
+            print("bandprec: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:
         if args.traceback:
             raise
-        expected = _expected(exc)
-        kind = "error" if expected else f"internal error ({type(exc).__name__}; rerun with --traceback)"
-        lines = str(exc).strip().splitlines() or [type(exc).__name__]
-        # a config error lists one problem per line (task options, say): all of them; anything else: its first line
-        for line in lines if isinstance(exc, ConfigError) else lines[:1]:
-            print(f"bandprec: {kind}: {line}", file=sys.stderr)
-        return 2 if expected else 1
+        return _rank_exit(_report(exc))
+
+
+def _rank_exit(code: int) -> int:
+    """A rank of several ends at once (files are closed, its process group destroyed): the interpreter's teardown
+    can abort on the threads of torch.distributed still joinable (``terminate called without an active exception``),
+    which the launcher would take for a failed rank. Elsewhere: ``code``."""
+    from .distributed import joined
+
+    if not joined():
+        return code
+    with contextlib.suppress(Exception):
+        sys.stdout.flush()
+        sys.stderr.flush()
+    os._exit(code)
+
+def _report(exc: Exception) -> int:
+    """Print ``exc`` as the command's error (one line; a config error one line per problem); the exit code.
+
+    A rank of a launched run hands its line to the launcher, which prints the failed run's one line; under torchrun
+    each failing rank prints its own, naming itself; a rank that ended because another failed prints nothing."""
+    from .distributed import PeerFailure, rank_environment
+    from .launch import PEER_EXIT, report_rank_error
+
+    env = rank_environment()
+    if isinstance(exc, PeerFailure) and env is not None:
+        return PEER_EXIT
+    expected = _expected(exc)
+    kind = "error" if expected else f"internal error ({type(exc).__name__}; rerun with --traceback)"
+    lines = str(exc).strip().splitlines() or [type(exc).__name__]
+    # a config error lists one problem per line (task options, say): all of them; anything else: its first line
+    lines = lines if isinstance(exc, ConfigError) else lines[:1]
+    if env is not None and env["WORLD_SIZE"] > 1 and not report_rank_error(kind, "; ".join(lines)):
+        lines = [f"rank {env['RANK']}: {line}" for line in lines]
+    elif env is not None and env["WORLD_SIZE"] > 1:
+        lines = []
+    for line in lines:
+        print(f"bandprec: {kind}: {line}", file=sys.stderr)
+    return 2 if expected else 1
 
 
 if __name__ == "__main__":

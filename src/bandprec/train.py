@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import collections
 import copy
+import dataclasses
 import math
 import os
 import shlex
@@ -28,6 +29,8 @@ from torch import nn
 
 from .band import NotPositiveDefiniteError
 from .config import TrainConfig, build_layer, load_config, resolve_config
+from .distributed import Ranks
+from .distributed import ranks as current_ranks
 from .errors import CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError  # noqa: F401 (old home)
 from .layer import DynamicsLayer
 from .resume import RESUME_MAY_CHANGE, prepare_run_dir, resume_changes, show  # noqa: F401
@@ -66,6 +69,8 @@ __all__ = [
 #: A step whose loss exceeds this multiple of the median over the last BLOWUP_WINDOW steps stops the run.
 BLOWUP_FACTOR = 1e3
 BLOWUP_WINDOW = 100
+#: Seconds within which a rank takes a second SIGINT or SIGTERM for the first one, forwarded by its launcher.
+REPEAT_WINDOW = 2.0
 
 @dataclass
 class RunResult:
@@ -110,17 +115,22 @@ def _lr_factor(config: TrainConfig, step: int) -> float:
 
 
 class _StopRequest:
-    """SIGINT/SIGTERM during training: finish the step, checkpoint, stop (a second Ctrl-C aborts)."""
+    """SIGINT/SIGTERM during training: finish the step, checkpoint, stop (a second Ctrl-C aborts). In a rank of an
+    elastic launch a repeat within :data:`REPEAT_WINDOW` s is the same Ctrl-C, forwarded by the launcher."""
 
     def __init__(self) -> None:
         self.requested = False
+        self.first = 0.0
+        self.window = REPEAT_WINDOW if "TORCHELASTIC_RUN_ID" in os.environ else 0.0
 
     @contextmanager
     def installed(self) -> Iterator[None]:
         def handler(signum: int, frame: Any) -> None:
             if self.requested:
+                if time.monotonic() - self.first < self.window:
+                    return
                 raise KeyboardInterrupt
-            self.requested = True
+            self.requested, self.first = True, time.monotonic()
 
         previous = {}
         try:
@@ -153,6 +163,10 @@ def train(
     ``lr_decay`` or ``lr_decay_every`` is printed and recorded under ``changes`` in
     ``config.json``. A diverged run raises :class:`~bandprec.errors.DivergenceError`, whose
     message names the command that resumes it with a lower learning rate.
+
+    Inside a torch.distributed process group (``bandprec train --nproc N``, torchrun) every rank calls it: each
+    computes its slice of the global batch, rank 0 alone prepares the run directory, writes the log and the
+    checkpoints and prints (docs/training.md); each rank returns the same result.
     """
     if isinstance(run_dir, str) and not run_dir.strip():
         raise ConfigError("the run directory must not be empty")
@@ -160,7 +174,8 @@ def train(
     run_dir = Path(run_dir)
     files = RunDir(run_dir)
     task = load_task(config.task, **config.task_options)
-    checkpoint, saved = prepare_run_dir(run_dir, config, task, resume)
+    ranks = current_ranks()
+    checkpoint, saved = ranks.lead_first(prepare_run_dir, run_dir, config, task, resume)  # broadcast to the ranks
 
     torch.manual_seed(config.seed)
     model = task.build_model()
@@ -182,10 +197,12 @@ def train(
             raise CheckpointError(f"the checkpoint in {run_dir} does not fit this task's model: {exc}") from None
     # config.json only now, once the checkpoint fits: a refused resume leaves the run as it was
     changes = resume_changes(saved[0], config, start) if saved is not None else []
-    write_run_config(run_dir, config, (saved[1] if saved is not None else []) + changes)
-    for c in changes:
-        print(f"{run_dir}: resumed at step {c['step']}: {c['key']} {show(c['old'])} → {show(c['new'])}", flush=True)
-    layer = build_layer(task, config)
+    if ranks.lead:
+        write_run_config(run_dir, config, (saved[1] if saved is not None else []) + changes)
+        for c in changes:
+            print(f"{run_dir}: resumed at step {c['step']}: {c['key']} {show(c['old'])} → {show(c['new'])}", flush=True)
+    # ranks replace the layer's helper processes: each rank computes its slice in its own process
+    layer = build_layer(task, config if ranks.world == 1 else dataclasses.replace(config, workers=0))
 
     def state(step: int) -> dict[str, Any]:
         """The checkpoint of ``step``: a copy, so that later steps leave it as it is."""
@@ -202,8 +219,9 @@ def train(
 
     def write(checkpoint_state: dict[str, Any]) -> None:
         nonlocal saved_step
-        log.flush()
-        save_atomic(checkpoint_state, files.checkpoint)
+        if log is not None:  # rank 0 writes the run's files
+            log.flush()
+            save_atomic(checkpoint_state, files.checkpoint)
         saved_step = checkpoint_state["step"]
 
     def diverged(reason: str) -> DivergenceError:
@@ -215,10 +233,10 @@ def train(
         command = shlex.join(["bandprec", "train", config.task, "--out", str(run_dir), "--resume", "--lr", f"{config.lr / 10:g}"])
         return DivergenceError(f"{reason}; the run stopped, {held}; lower the learning rate and resume: {command}")
 
-    log = RunLog(files.log, keep_until=start if resume else None, tensorboard=tensorboard)
+    log = RunLog(files.log, keep_until=start if resume else None, tensorboard=tensorboard) if ranks.lead else None
     stop = _StopRequest()
     bar = None
-    if progress:
+    if progress and ranks.lead:
         from tqdm import tqdm
 
         bar = tqdm(total=config.steps, initial=start, desc=f"train {config.task}", unit="step", dynamic_ncols=True)
@@ -230,7 +248,7 @@ def train(
     t0 = time.perf_counter()
     try:
         with stop.installed():
-            while step < config.steps and not stop.requested:
+            while step < config.steps and not ranks.any(stop.requested):  # the ranks stop at the same step
                 factor = _lr_factor(config, step)
                 lr_factors = schedule.lr_factors(step + 1)
                 check_lr_factors(lr_factors, group_names, config.task)
@@ -238,7 +256,7 @@ def train(
                     g["lr"] = config.lr * factor * lr_factors.get(g.get("name"), 1.0)
                 try:
                     row = _train_step(task, schedule.weights(step + 1), model, layer, optimizer, generator, config,
-                                      step, recent)
+                                      step, recent, ranks)
                 except _Diverged as exc:
                     raise diverged(str(exc)) from None
                 if pending is not None:
@@ -248,7 +266,8 @@ def train(
                 schedule.update(step, row)
                 extra = {f"x_{k}": float(v) for k, v in task.log_values(model).items()}
                 row = {"step": step, "lr": config.lr * factor, **row, **extra, "time": time.perf_counter() - t0}
-                log.write(row)
+                if log is not None:
+                    log.write(row)
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(_postfix(row, task.term_units), refresh=False)
@@ -263,13 +282,14 @@ def train(
     finally:
         if bar is not None:
             bar.close()
-        log.close()
+        if log is not None:
+            log.close()
         layer.close()
-    if step >= config.steps:
+    if step >= config.steps and ranks.lead:
         save_atomic(
             {"format": FORMAT, "step": step, "task": config.task, "model": model.state_dict()}, files.model
         )
-    return RunResult(run_dir, task, model, step, schedule, interrupted=stop.requested, changes=changes)
+    return RunResult(run_dir, task, model, step, schedule, interrupted=step < config.steps, changes=changes)
 
 
 def _check_blowup(recent: collections.deque[float], total: float, step: int) -> None:
@@ -292,44 +312,64 @@ def _train_step(
     config: TrainConfig,
     step: int,
     recent: collections.deque[float],
+    ranks: Ranks,
 ) -> dict[str, float]:
     """One optimizer step (step ``step + 1``) with the terms' ``weights``; raises :class:`_Diverged`, before
-    touching the model's weights, where the loss diverged."""
-    inputs = task.sample(config.batch_size, generator)
+    touching the model's weights, where the loss diverged. Under several ranks each computes its slice of the
+    global batch and the gradients are summed (:mod:`bandprec.distributed`); every rank takes the same decisions."""
+    n, batch = step + 1, config.batch_size
+    inputs = task.sample(batch, generator)[ranks.share(batch)]  # the global batch, drawn on every rank: a slice
     trajectory = model(inputs)
+    problem = None
     if not (torch.isfinite(trajectory.q).all() and torch.isfinite(trajectory.q_start).all()):
-        raise _Diverged(f"the model's trajectory became non-finite at step {step + 1}")
-    try:
-        q_out, dyn = layer(trajectory.q, trajectory.q_start, data=trajectory.extras)
-    except FloatingPointError as exc:  # finite, but so far out that the dynamics overflow
-        raise _Diverged(f"training diverged at step {step + 1}: {exc}") from None
+        problem = f"the model's trajectory became non-finite at step {n}"
+    else:
+        try:
+            q_out, dyn = layer(trajectory.q, trajectory.q_start, data=trajectory.extras)
+        except FloatingPointError as exc:  # finite, but so far out that the dynamics overflow
+            problem = f"training diverged at step {n}: {exc}"
+    problem = ranks.first(problem)
+    if problem is not None:
+        raise _Diverged(problem)
     terms = {**dyn, **task.loss_terms(inputs, trajectory, q_out)}
     missing = set(terms) - set(weights)
     if missing:
         raise ValueError(f"task {config.task!r} gives no weight for the terms {sorted(missing)}")
-    total = sum(weights[k] * v.mean() for k, v in terms.items())
-    value = float(total.detach())
+    if ranks.world == 1:
+        total = sum(weights[k] * v.mean() for k, v in terms.items())
+        value = float(total.detach())
+        means = {k: float(v.detach().mean()) for k, v in terms.items()}
+    else:  # this rank's share of the batch sum: the ranks' gradients add up to the single process's
+        total = sum(weights[k] * (v.sum() / batch) for k, v in terms.items())
+        sums = ranks.sum(torch.stack([v.detach().sum() for v in terms.values()]).to(torch.float64))
+        means = {k: float(s) / batch for k, s in zip(terms, sums)}
+        value = float(sum(weights[k] * means[k] for k in terms))
     if not math.isfinite(value):
-        raise _Diverged(f"the loss became {value} at step {step + 1}")
-    _check_blowup(recent, value, step + 1)
+        raise _Diverged(f"the loss became {value} at step {n}")
+    _check_blowup(recent, value, n)
     optimizer.zero_grad(set_to_none=True)
+    problem = None
     try:
         total.backward()
     except NotPositiveDefiniteError as exc:
-        raise _Diverged(f"training diverged at step {step + 1} (loss {value:.3g}, {exc}; more damping may help)") from None
+        problem = f"training diverged at step {n} (loss {value:.3g}, {exc}; more damping may help)"
     except FloatingPointError as exc:  # the layer's gradient overflows
-        raise _Diverged(f"training diverged at step {step + 1} (loss {value:.3g}): {exc}") from None
+        problem = f"training diverged at step {n} (loss {value:.3g}): {exc}"
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    problem = ranks.sum_gradients(params, problem)
+    if problem is not None:
+        raise _Diverged(problem)
     if config.clip_grad_norm is not None:
-        params = [p for g in optimizer.param_groups for p in g["params"]]
         torch.nn.utils.clip_grad_norm_(params, config.clip_grad_norm)
     optimizer.step()
     row = {"total": value}
-    row.update({k: float(v.detach().mean()) for k, v in terms.items() if k not in layer.curvature_only})
+    row.update({k: means[k] for k in terms if k not in layer.curvature_only})
     row.update({f"w_{k}": float(w) for k, w in weights.items()})
     steps = layer.last_steps
     if steps is not None:  # the step control: how many samples the trust region bounded, and their damping
-        row["step_bounded"] = float(steps.bounded.mean())
-        row["step_damping"] = float(np.median(steps.damping))
+        bounded, damping = ranks.concatenate(steps.bounded, steps.damping)
+        row["step_bounded"] = float(bounded.mean())
+        row["step_damping"] = float(np.median(damping))
     return row
 
 
