@@ -82,7 +82,7 @@ class Ranks:
 
     def first(self, problem: str | None) -> str | None:
         """The first rank's problem (a message), if any rank has one: the same on every rank."""
-        if self.world == 1:
+        if self.world == 1 or not self.any(problem is not None):  # one small all-reduce; messages only then
             return problem
         return next((p for p in self.gather(problem) if p is not None), None)
 
@@ -105,12 +105,16 @@ class Ranks:
             offset += size
         return None
 
-    def concatenate(self, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Per-sample arrays of this rank's slice, joined over the ranks in batch order."""
+    def concatenate(self, batch: int, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Per-sample numbers of this rank's slice (arrays of its length), joined over the ranks in batch order
+        into arrays of ``batch`` (float64; one all-reduce)."""
         if self.world == 1:
             return arrays
-        parts = self.gather(arrays)
-        return tuple(np.concatenate([part[i] for part in parts]) for i in range(len(arrays)))
+        share = self.share(batch)
+        joined = torch.zeros(len(arrays), batch, dtype=torch.float64)
+        for i, a in enumerate(arrays):
+            joined[i, share] = torch.as_tensor(np.asarray(a, dtype=np.float64))
+        return tuple(self.sum(joined).numpy())
 
     def lead_first(self, fn: Any, *args: Any) -> Any:
         """``fn(*args)`` run on rank 0 only, its result broadcast; an error there is raised on rank 0 and ends

@@ -367,7 +367,7 @@ def _train_step(
     row.update({f"w_{k}": float(w) for k, w in weights.items()})
     steps = layer.last_steps
     if steps is not None:  # the step control: how many samples the trust region bounded, and their damping
-        bounded, damping = ranks.concatenate(steps.bounded, steps.damping)
+        bounded, damping = ranks.concatenate(batch, steps.bounded, steps.damping)
         row["step_bounded"] = float(bounded.mean())
         row["step_damping"] = float(np.median(damping))
     return row
