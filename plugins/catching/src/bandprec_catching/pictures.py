@@ -78,17 +78,33 @@ def _ball_path(plan: Plan, i: int, recording: Recording | None, times: np.ndarra
     return path
 
 
-def _scene_axes(ax, points: np.ndarray) -> None:
+def _scene_axes(ax, points: np.ndarray, floor: float | None = -0.6) -> tuple[np.ndarray, np.ndarray]:
+    """Equal-aspect 3-D axes around ``points`` (z from ``floor`` up at least), with few, small ticks; returns the
+    box (low and high corners)."""
+    from matplotlib.ticker import MaxNLocator
+
     lo, hi = points.min(0), points.max(0)
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2 + 0.05
-    ax.set_xlim(centre[0] - half, centre[0] + half)
-    ax.set_ylim(centre[1] - half, centre[1] + half)
-    ax.set_zlim(max(centre[2] - half, -0.6), centre[2] + half)
+    low = np.array([centre[0] - half, centre[1] - half, centre[2] - half if floor is None else max(centre[2] - half, floor)])
+    high = centre + half
+    ax.set_xlim(low[0], high[0])
+    ax.set_ylim(low[1], high[1])
+    ax.set_zlim(low[2], high[2])
     ax.set_box_aspect((1, 1, 1))
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_zlabel("z (m)")
+    for axis, name in zip((ax.xaxis, ax.yaxis, ax.zaxis), "xyz"):
+        axis.set_major_locator(MaxNLocator(4))
+        axis.set_tick_params(labelsize=7, pad=0)
+        axis.set_label_text(f"{name} (m)", fontsize=8)
+        axis.labelpad = 2
     ax.view_init(elev=18, azim=-60)
+    return low, high
+
+
+def _inside(path: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """``path`` with its points outside ``box`` left out (NaN): matplotlib's 3-D lines are not clipped to the axes."""
+    out = path.astype(float).copy()
+    out[((path < box[0] - 1e-9) | (path > box[1] + 1e-9)).any(1)] = np.nan
+    return out
 
 
 def _draw_pedestal(ax, config: SceneConfig) -> None:
@@ -131,18 +147,27 @@ def catch_figure(
     picks = [0, catch_knot // 2, catch_knot, (catch_knot + end) // 2, end]
     near = times >= plan.t_catch[i] - 0.25  # the last 0.25 s of the flight and what follows
     bound = np.vstack([ball[near], *(skeleton(knots[k])[0] for k in picks)])
-    fig = plt.figure(figsize=(19, 4.6))
+    fig = plt.figure(figsize=(15, 10))
     for n, k in enumerate(picks):
-        ax = fig.add_subplot(1, len(picks), n + 1, projection="3d")
+        ax = fig.add_subplot(2, 3, n + 1, projection="3d")
         _draw_pedestal(ax, skeleton.config)
-        ax.plot(*ball[near].T, color="orange", lw=1.2, ls="--")
+        box = _scene_axes(ax, bound)
+        ax.plot(*_inside(ball, box).T, color="orange", lw=1.2, ls="--")  # the path within the panel's box
         _draw_arm(ax, skeleton, knots[k], 1.0, ball[k] if near[k] else None, reaction[k] if k >= catch_knot else None)
-        _scene_axes(ax, bound)
         label = ("start", "approach", "catch", "balancing", "end")[n]
-        ax.set_title(f"{label}: t = {k * plan.dt:.2f} s", fontsize=10)
+        ax.set_title(f"{label}: t = {k * plan.dt:.2f} s", fontsize=11)
+    # the sixth panel: the whole throw, from where it starts, and the arm at the catch
+    ax = fig.add_subplot(2, 3, 6, projection="3d")
+    _draw_pedestal(ax, skeleton.config)
+    _scene_axes(ax, np.vstack([plan.p0[i][None], ball, skeleton(knots[catch_knot])[0]]), floor=None)
+    ax.plot(*np.vstack([plan.p0[i][None], ball]).T, color="orange", lw=1.2, ls="--")
+    ax.scatter(*plan.p0[i], color="orange", s=40, marker="x", depthshade=False)
+    _draw_arm(ax, skeleton, knots[catch_knot], 1.0, ball[catch_knot], None)
+    ax.set_title(f"the throw from ({', '.join(f'{c:.2f}' for c in plan.p0[i])}) m, caught at "
+                 f"t = {plan.t_catch[i]:.2f} s", fontsize=11)
     fig.suptitle(
-        "blue: arm (joint origins), red: bat, orange: ball and its path, green: f̈ − g, the bat's push on the ball (eqs. 20–23)",
-        fontsize=9,
+        "blue: arm (joint origins), red: bat, orange: ball and its path, green: f̈ − g, the bat's push on the ball "
+        "(eqs. 20–23)", fontsize=11,
     )
     return save_figure(fig, path)
 
@@ -208,14 +233,14 @@ def animate(
     def draw(n: int):
         ax.cla()
         _draw_pedestal(ax, skeleton.config)
-        ax.plot(*ball[near][: max(0, n + 1 - int(np.argmax(near)))].T, color="orange", lw=1, ls="--")
+        box = _scene_axes(ax, bound)
+        ax.plot(*_inside(ball[near][: max(0, n + 1 - int(np.argmax(near)))], box).T, color="orange", lw=1, ls="--")
         points, ring, _, _ = frames[n]
         ax.plot(*points.T, color="tab:blue", lw=5, solid_capstyle="round")
         ax.scatter(*points[1:-1].T, color="navy", s=14, depthshade=False)
         ax.plot(*ring.T, color="tab:red", lw=2.5)
         if near[n]:
             ax.scatter(*ball[n], color="orange", s=70, edgecolor="k", depthshade=False)
-        _scene_axes(ax, bound)
         ax.set_title(f"t = {times[n]:.2f} s" + ("   (hold)" if times[n] > end * plan.dt else ""), fontsize=9)
         return []
 
