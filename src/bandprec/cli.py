@@ -94,13 +94,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .sweep import load_grid, sweep
+    from .sweep import SweepStopped, load_grid, sweep
 
     if args.nproc < 1:
         raise CommandError(f"--nproc must be a positive number of runs, got {args.nproc}")
     out = _path(args.out, "--out") or Path("runs") / f"sweep-{args.task}"
     base, grid = load_grid(_path(args.config, "--config"))
-    table = sweep(args.task, base, grid, out, nproc=args.nproc, evaluate=not args.no_eval)
+    try:
+        table = sweep(args.task, base, grid, out, nproc=args.nproc, evaluate=not args.no_eval)
+    except SweepStopped as stop:
+        print(f"stopped; written {stop.table} with the runs so far; the same command continues the sweep")
+        return 130
     print(f"written {table} and {table.with_suffix('.md')}")
     return 0
 

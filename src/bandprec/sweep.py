@@ -27,10 +27,20 @@ from .atomic import write_atomic
 from .config import load_config
 from .errors import ConfigError
 
-__all__ = ["expand_grid", "load_grid", "sweep"]
+__all__ = ["SweepStopped", "expand_grid", "load_grid", "sweep"]
 
 TABLE_CSV = "sweep.csv"
 TABLE_MD = "sweep.md"
+#: The marker a stopped sweep leaves in its directory while it stops, so that no queued run starts.
+STOP_MARKER = ".stopping"
+
+
+class SweepStopped(KeyboardInterrupt):
+    """Ctrl-C stopped the sweep; its table (``table``) holds the runs so far."""
+
+    def __init__(self, table: Path) -> None:
+        super().__init__(str(table))
+        self.table = table
 
 
 def load_grid(path: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, list[Any]]]:
@@ -86,6 +96,8 @@ def _run(data: dict[str, Any], run_dir: str, evaluate: bool) -> dict[str, Any]:
     from .train import train
 
     row: dict[str, Any] = {}
+    if (Path(run_dir).parent / STOP_MARKER).exists():  # queued before the sweep was stopped
+        return {"status": "not run"}
     try:
         config = resolve_config(data)
         result = train(config, run_dir, resume=RunDir(run_dir).config.is_file(), progress=False, tensorboard=False)
@@ -110,7 +122,8 @@ def sweep(task: str, base: Mapping[str, Any], grid: Mapping[str, Sequence[Any]],
           nproc: int = 1, evaluate: bool = True, report: Callable[[str], None] = print) -> Path:
     """Train every combination of ``grid`` over ``base`` for ``task``, ``nproc`` runs at a time, into ``out``;
     returns the path of the table (``sweep.csv``; ``sweep.md`` beside it). Each run is one process with
-    ``workers=0`` unless the grid sets ``workers``."""
+    ``workers=0`` unless the grid sets ``workers``. Ctrl-C: the running runs stop gracefully, no other starts, the
+    table is written and :class:`SweepStopped` raised."""
     from .tasks import _registry, available_tasks, load_task
 
     if "task" in base and base["task"] != task:
@@ -125,6 +138,8 @@ def sweep(task: str, base: Mapping[str, Any], grid: Mapping[str, Sequence[Any]],
     os.environ.setdefault("BANDPREC_THREADS", str(max(1, cores // nproc)))
     rows: dict[str, dict[str, Any]] = {}
     stopped = False
+    marker = out / STOP_MARKER
+    marker.unlink(missing_ok=True)
     with futures.ProcessPoolExecutor(max_workers=nproc, mp_context=multiprocessing.get_context("spawn"),
                                      initializer=_register, initargs=({task: _registry[task]},)) as pool:
         pending = {pool.submit(_run, data, str(out / name), evaluate): name for name, _, data in runs}
@@ -136,6 +151,7 @@ def sweep(task: str, base: Mapping[str, Any], grid: Mapping[str, Sequence[Any]],
                     report(f"{name}: {rows[name]['status']}")
             except KeyboardInterrupt:  # the runs got the Ctrl-C too: they checkpoint and stop; start no others
                 stopped = True
+                marker.touch()
                 for fut in list(pending):
                     if fut.cancel():
                         rows[pending.pop(fut)] = {"status": "not run"}
@@ -143,9 +159,10 @@ def sweep(task: str, base: Mapping[str, Any], grid: Mapping[str, Sequence[Any]],
                 for name in pending.values():
                     rows[name] = {"status": f"failed: its process ended ({exc})"}
                 pending = {}
+    marker.unlink(missing_ok=True)
     path = _write_table(out, [(name, varied, rows.get(name, {"status": "not run"})) for name, varied, _ in runs])
     if stopped:
-        raise KeyboardInterrupt
+        raise SweepStopped(path)
     return path
 
 
