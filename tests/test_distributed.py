@@ -130,6 +130,8 @@ def test_nproc_is_refused_under_torchrun_and_checked(capsys, monkeypatch):
 
     assert main(["train", "toy", "--nproc", "0"]) == 2
     assert "--nproc must be a positive number" in capsys.readouterr().err
+    assert main(["train", "toy", "--nproc", "17"]) == 2
+    assert "--nproc 17 exceeds the batch of 16 samples" in capsys.readouterr().err
     monkeypatch.setenv("RANK", "0")
     monkeypatch.setenv("WORLD_SIZE", "2")
     assert main(["train", "toy", "--nproc", "2"]) == 2

@@ -80,6 +80,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         data = {**saved, **{k: v for k, v in data.items() if k != "task"}}
     config: TrainConfig = resolve_config(data)
     if args.nproc is not None and args.nproc > 1 and not launched():  # checked here, then run by every rank
+        if args.nproc > config.batch_size:
+            raise CommandError(f"--nproc {args.nproc} exceeds the batch of {config.batch_size} samples: every rank "
+                               "computes a slice of the batch")
         return launch(args.nproc, args.argv)
     with process_group() as ranks:
         result = train(config, run_dir, resume=args.resume, progress=not args.quiet)

@@ -175,6 +175,9 @@ def train(
     files = RunDir(run_dir)
     task = load_task(config.task, **config.task_options)
     ranks = current_ranks()
+    if ranks.world > config.batch_size:
+        raise ConfigError(f"{ranks.world} ranks need a batch of at least {ranks.world} samples (batch_size is "
+                          f"{config.batch_size}): every rank computes a slice of the batch")
     checkpoint, saved = ranks.lead_first(prepare_run_dir, run_dir, config, task, resume)  # broadcast to the ranks
 
     torch.manual_seed(config.seed)
