@@ -72,6 +72,7 @@ BLOWUP_WINDOW = 100
 #: Seconds within which a rank takes a second SIGINT or SIGTERM for the first one, forwarded by its launcher.
 REPEAT_WINDOW = 2.0
 
+
 @dataclass
 class RunResult:
     """What :func:`train` returns."""
