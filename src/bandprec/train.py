@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import collections
 import copy
-import json
+import dataclasses
 import math
 import os
 import shlex
@@ -28,19 +28,20 @@ import torch
 from torch import nn
 
 from .band import NotPositiveDefiniteError
-from .config import TrainConfig, _plain, build_layer, load_config, resolve_config
+from .config import TrainConfig, build_layer, load_config, resolve_config
+from .distributed import Ranks
+from .distributed import ranks as current_ranks
 from .errors import CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError  # noqa: F401 (old home)
 from .layer import DynamicsLayer
+from .resume import RESUME_MAY_CHANGE, prepare_run_dir, resume_changes, show  # noqa: F401
 from .rundir import (  # CHECKSUM, FINAL_MODEL, LOG: names this module held before the split
     CHECKPOINT,
     CHECKSUM,  # noqa: F401
-    CONFIG,
     FINAL_MODEL,  # noqa: F401
     FORMAT,
     LOG,  # noqa: F401
     RunDir,
     _first_non_finite,
-    _RunConfig,
     load_checkpoint,
     load_run,
     read_run_config,
@@ -48,6 +49,7 @@ from .rundir import (  # CHECKSUM, FINAL_MODEL, LOG: names this module held befo
     write_run_config,
 )
 from .runlog import RunLog
+from .schedule import Schedule, check_lr_factors
 from .tasks import Task, load_task
 
 __all__ = [
@@ -67,10 +69,8 @@ __all__ = [
 #: A step whose loss exceeds this multiple of the median over the last BLOWUP_WINDOW steps stops the run.
 BLOWUP_FACTOR = 1e3
 BLOWUP_WINDOW = 100
-
-#: The config fields a resume may change (each change is recorded under ``changes`` in ``config.json``);
-#: any other difference would make another experiment.
-RESUME_MAY_CHANGE = ("steps", "lr", "lr_decay", "lr_decay_every")
+#: Seconds within which a rank takes a second SIGINT or SIGTERM for the first one, forwarded by its launcher.
+REPEAT_WINDOW = 2.0
 
 
 @dataclass
@@ -81,15 +81,24 @@ class RunResult:
     task: Task
     model: nn.Module
     step: int
+    #: the run's schedule (``task.schedule()``), in its state after the last step
+    schedule: Schedule | None = None
     interrupted: bool = False
     #: the config changes this resume made: ``{"step", "key", "old", "new"}`` each (also in ``config.json``)
     changes: list[dict[str, Any]] = field(default_factory=list)
 
 
 def _make_optimizer(config: TrainConfig, groups: list[dict[str, Any]]) -> torch.optim.Optimizer:
+    names = [g["name"] for g in groups if "name" in g]
+    if len(set(names)) < len(names):
+        raise ValueError(f"task {config.task!r}: its parameter groups' names repeat: {names}")
+    if any("lr_scale" in g for g in groups):
+        raise ValueError(
+            f"task {config.task!r}: a parameter group sets 'lr_scale', which bandprec no longer reads: name the group "
+            "and return its factor from the schedule's lr_factors(step) (docs/plugins.md, 'Schedules')"
+        )
     for g in groups:
-        g.setdefault("lr_scale", 1.0)
-        g["lr"] = config.lr * g["lr_scale"]
+        g["lr"] = config.lr
     cls = getattr(torch.optim, config.optimizer)
     try:
         return cls(groups, **config.optimizer_options)
@@ -98,6 +107,7 @@ def _make_optimizer(config: TrainConfig, groups: list[dict[str, Any]]) -> torch.
 
 
 def _lr_factor(config: TrainConfig, step: int) -> float:
+    """The learning-rate schedule's factor for the step after ``step`` steps (step ``step + 1``)."""
     if config.lr_schedule == "step":
         return config.lr_decay ** (step // config.lr_decay_every)
     if config.lr_schedule == "cosine":
@@ -106,17 +116,22 @@ def _lr_factor(config: TrainConfig, step: int) -> float:
 
 
 class _StopRequest:
-    """SIGINT/SIGTERM during training: finish the step, checkpoint, stop (a second Ctrl-C aborts)."""
+    """SIGINT/SIGTERM during training: finish the step, checkpoint, stop (a second Ctrl-C aborts). In a rank of an
+    elastic launch a repeat within :data:`REPEAT_WINDOW` s is the same Ctrl-C, forwarded by the launcher."""
 
     def __init__(self) -> None:
         self.requested = False
+        self.first = 0.0
+        self.window = REPEAT_WINDOW if "TORCHELASTIC_RUN_ID" in os.environ else 0.0
 
     @contextmanager
     def installed(self) -> Iterator[None]:
         def handler(signum: int, frame: Any) -> None:
             if self.requested:
+                if time.monotonic() - self.first < self.window:
+                    return
                 raise KeyboardInterrupt
-            self.requested = True
+            self.requested, self.first = True, time.monotonic()
 
         previous = {}
         try:
@@ -129,61 +144,6 @@ class _StopRequest:
         finally:
             for sig, old in previous.items():
                 signal.signal(sig, old)
-
-
-
-def _show(value: Any) -> str:
-    return json.dumps(value)
-
-
-def _check_resume(run_dir: Path, config: TrainConfig, task: Task) -> _RunConfig:
-    """Check that ``config`` may resume the run in ``run_dir``; returns the run's config and its changes."""
-    if not RunDir(run_dir).config.is_file():
-        raise CheckpointError(f"{run_dir} holds no run to resume (no {CONFIG})")
-    saved, history = read_run_config(run_dir)
-    mine = config.to_dict()
-    # a run of an older version recorded only the options it set: compare with the defaults filled in
-    saved["task_options"] = _plain({**task.default_options, **saved.get("task_options", {})})
-    mine["task_options"] = _plain({**task.default_options, **mine["task_options"]})
-    differ = sorted(k for k in mine if k not in RESUME_MAY_CHANGE and saved.get(k) != mine[k])
-    if differ:
-        raise CheckpointError(
-            f"the config differs from the run's in {differ}; on resume only {', '.join(RESUME_MAY_CHANGE)} may "
-            "change (any other change makes another experiment: train a new run with another --out)"
-        )
-    if config.lr_schedule == "cosine" and saved.get("steps") != config.steps:
-        raise CheckpointError(
-            f"the run's cosine schedule spans its {saved.get('steps')} steps; with --steps {config.steps} the "
-            "learning rate would jump to another curve. Resume with the run's steps, or train a new run"
-        )
-    return saved, history
-
-
-def _prepare_run_dir(
-    run_dir: Path, config: TrainConfig, task: Task, resume: bool
-) -> tuple[dict[str, Any] | None, _RunConfig | None]:
-    """Create the run directory, or check it for a resume; returns the checkpoint to resume from and, on a
-    resume, the run's saved config and changes."""
-    files = RunDir(run_dir)
-    ckpt_path = files.checkpoint
-    if resume:
-        saved = _check_resume(run_dir, config, task)
-        return (load_checkpoint(ckpt_path) if ckpt_path.exists() else None), saved
-    if ckpt_path.exists() or files.model.exists():
-        raise CheckpointError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return None, None
-
-
-def _resume_changes(saved: dict[str, Any], config: TrainConfig, step: int) -> list[dict[str, Any]]:
-    """The allowed fields that this resume changes, in the config's field order, as applied at ``step``."""
-    mine = config.to_dict()
-    return [
-        {"step": step, "key": k, "old": saved.get(k), "new": mine[k]}
-        for k in mine
-        if k in RESUME_MAY_CHANGE and saved.get(k) != mine[k]
-    ]
-
 
 
 class _Diverged(FloatingPointError):
@@ -204,6 +164,10 @@ def train(
     ``lr_decay`` or ``lr_decay_every`` is printed and recorded under ``changes`` in
     ``config.json``. A diverged run raises :class:`~bandprec.errors.DivergenceError`, whose
     message names the command that resumes it with a lower learning rate.
+
+    Inside a torch.distributed process group (``bandprec train --nproc N``, torchrun) every rank calls it: each
+    computes its slice of the global batch, rank 0 alone prepares the run directory, writes the log and the
+    checkpoints and prints (docs/training.md); each rank returns the same result.
     """
     if isinstance(run_dir, str) and not run_dir.strip():
         raise ConfigError("the run directory must not be empty")
@@ -211,11 +175,17 @@ def train(
     run_dir = Path(run_dir)
     files = RunDir(run_dir)
     task = load_task(config.task, **config.task_options)
-    checkpoint, saved = _prepare_run_dir(run_dir, config, task, resume)
+    ranks = current_ranks()
+    if ranks.world > config.batch_size:
+        raise ConfigError(f"{ranks.world} ranks need a batch of at least {ranks.world} samples (batch_size is "
+                          f"{config.batch_size}): every rank computes a slice of the batch")
+    checkpoint, saved = ranks.lead_first(prepare_run_dir, run_dir, config, task, resume)  # broadcast to the ranks
 
     torch.manual_seed(config.seed)
     model = task.build_model()
     optimizer = _make_optimizer(config, task.param_groups(model))
+    schedule = task.schedule()
+    group_names = {g["name"] for g in optimizer.param_groups if "name" in g}
     generator = torch.Generator().manual_seed(config.seed)
     start = 0
     if checkpoint is not None:
@@ -223,16 +193,20 @@ def train(
             model.load_state_dict(checkpoint["model"])
             optimizer.load_state_dict(checkpoint["optimizer"])
             generator.set_state(checkpoint["generator"])
-            task.load_state_dict(checkpoint["task"])
+            for g in optimizer.param_groups:  # a checkpoint of an older version: its groups carried lr_scale
+                g.pop("lr_scale", None)
+            schedule.load_state_dict(checkpoint["task"])
             start = int(checkpoint["step"])
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
             raise CheckpointError(f"the checkpoint in {run_dir} does not fit this task's model: {exc}") from None
     # config.json only now, once the checkpoint fits: a refused resume leaves the run as it was
-    changes = _resume_changes(saved[0], config, start) if saved is not None else []
-    write_run_config(run_dir, config, (saved[1] if saved is not None else []) + changes)
-    for c in changes:
-        print(f"{run_dir}: resumed at step {c['step']}: {c['key']} {_show(c['old'])} → {_show(c['new'])}", flush=True)
-    layer = build_layer(task, config)
+    changes = resume_changes(saved[0], config, start) if saved is not None else []
+    if ranks.lead:
+        write_run_config(run_dir, config, (saved[1] if saved is not None else []) + changes)
+        for c in changes:
+            print(f"{run_dir}: resumed at step {c['step']}: {c['key']} {show(c['old'])} → {show(c['new'])}", flush=True)
+    # ranks replace the layer's helper processes: each rank computes its slice in its own process
+    layer = build_layer(task, config if ranks.world == 1 else dataclasses.replace(config, workers=0))
 
     def state(step: int) -> dict[str, Any]:
         """The checkpoint of ``step``: a copy, so that later steps leave it as it is."""
@@ -242,15 +216,16 @@ def train(
             "model": copy.deepcopy(model.state_dict()),
             "optimizer": copy.deepcopy(optimizer.state_dict()),
             "generator": generator.get_state(),
-            "task": copy.deepcopy(task.state_dict()),
+            "task": copy.deepcopy(schedule.state_dict()),  # the schedule's state (the key of older versions)
         }
 
     saved_step = start if checkpoint is not None else None  # the step of the checkpoint on disk
 
     def write(checkpoint_state: dict[str, Any]) -> None:
         nonlocal saved_step
-        log.flush()
-        save_atomic(checkpoint_state, files.checkpoint)
+        if log is not None:  # rank 0 writes the run's files
+            log.flush()
+            save_atomic(checkpoint_state, files.checkpoint)
         saved_step = checkpoint_state["step"]
 
     def diverged(reason: str) -> DivergenceError:
@@ -262,10 +237,10 @@ def train(
         command = shlex.join(["bandprec", "train", config.task, "--out", str(run_dir), "--resume", "--lr", f"{config.lr / 10:g}"])
         return DivergenceError(f"{reason}; the run stopped, {held}; lower the learning rate and resume: {command}")
 
-    log = RunLog(files.log, keep_until=start if resume else None, tensorboard=tensorboard)
+    log = RunLog(files.log, keep_until=start if resume else None, tensorboard=tensorboard) if ranks.lead else None
     stop = _StopRequest()
     bar = None
-    if progress:
+    if progress and ranks.lead:
         from tqdm import tqdm
 
         bar = tqdm(total=config.steps, initial=start, desc=f"train {config.task}", unit="step", dynamic_ncols=True)
@@ -277,22 +252,26 @@ def train(
     t0 = time.perf_counter()
     try:
         with stop.installed():
-            while step < config.steps and not stop.requested:
+            while step < config.steps and not ranks.any(stop.requested):  # the ranks stop at the same step
                 factor = _lr_factor(config, step)
+                lr_factors = schedule.lr_factors(step + 1)
+                check_lr_factors(lr_factors, group_names, config.task)
                 for g in optimizer.param_groups:
-                    g["lr"] = config.lr * factor * g.get("lr_scale", 1.0)
+                    g["lr"] = config.lr * factor * lr_factors.get(g.get("name"), 1.0)
                 try:
-                    row = _train_step(task, model, layer, optimizer, generator, config, step, recent)
+                    row = _train_step(task, schedule.weights(step + 1), model, layer, optimizer, generator, config,
+                                      step, recent, ranks)
                 except _Diverged as exc:
                     raise diverged(str(exc)) from None
                 if pending is not None:
                     write(pending)
                     pending = None
                 step += 1
-                task.after_step(step, row, optimizer)
+                schedule.update(step, row)
                 extra = {f"x_{k}": float(v) for k, v in task.log_values(model).items()}
                 row = {"step": step, "lr": config.lr * factor, **row, **extra, "time": time.perf_counter() - t0}
-                log.write(row)
+                if log is not None:
+                    log.write(row)
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(_postfix(row, task.term_units), refresh=False)
@@ -307,13 +286,14 @@ def train(
     finally:
         if bar is not None:
             bar.close()
-        log.close()
+        if log is not None:
+            log.close()
         layer.close()
-    if step >= config.steps:
+    if step >= config.steps and ranks.lead:
         save_atomic(
             {"format": FORMAT, "step": step, "task": config.task, "model": model.state_dict()}, files.model
         )
-    return RunResult(run_dir, task, model, step, interrupted=stop.requested, changes=changes)
+    return RunResult(run_dir, task, model, step, schedule, interrupted=step < config.steps, changes=changes)
 
 
 def _check_blowup(recent: collections.deque[float], total: float, step: int) -> None:
@@ -328,6 +308,7 @@ def _check_blowup(recent: collections.deque[float], total: float, step: int) -> 
 
 def _train_step(
     task: Task,
+    weights: Mapping[str, float],
     model: nn.Module,
     layer: DynamicsLayer,
     optimizer: torch.optim.Optimizer,
@@ -335,44 +316,64 @@ def _train_step(
     config: TrainConfig,
     step: int,
     recent: collections.deque[float],
+    ranks: Ranks,
 ) -> dict[str, float]:
-    """One optimizer step; raises :class:`_Diverged`, before touching the weights, where the loss diverged."""
-    inputs = task.sample(config.batch_size, generator)
+    """One optimizer step (step ``step + 1``) with the terms' ``weights``; raises :class:`_Diverged`, before
+    touching the model's weights, where the loss diverged. Under several ranks each computes its slice of the
+    global batch and the gradients are summed (:mod:`bandprec.distributed`); every rank takes the same decisions."""
+    n, batch = step + 1, config.batch_size
+    inputs = task.sample(batch, generator)[ranks.share(batch)]  # the global batch, drawn on every rank: a slice
     trajectory = model(inputs)
+    problem = None
     if not (torch.isfinite(trajectory.q).all() and torch.isfinite(trajectory.q_start).all()):
-        raise _Diverged(f"the model's trajectory became non-finite at step {step + 1}")
-    try:
-        q_out, dyn = layer(trajectory.q, trajectory.q_start, data=trajectory.extras)
-    except FloatingPointError as exc:  # finite, but so far out that the dynamics overflow
-        raise _Diverged(f"training diverged at step {step + 1}: {exc}") from None
+        problem = f"the model's trajectory became non-finite at step {n}"
+    else:
+        try:
+            q_out, dyn = layer(trajectory.q, trajectory.q_start, data=trajectory.extras)
+        except FloatingPointError as exc:  # finite, but so far out that the dynamics overflow
+            problem = f"training diverged at step {n}: {exc}"
+    problem = ranks.first(problem)
+    if problem is not None:
+        raise _Diverged(problem)
     terms = {**dyn, **task.loss_terms(inputs, trajectory, q_out)}
-    weights = task.weights(step)
     missing = set(terms) - set(weights)
     if missing:
         raise ValueError(f"task {config.task!r} gives no weight for the terms {sorted(missing)}")
-    total = sum(weights[k] * v.mean() for k, v in terms.items())
-    value = float(total.detach())
+    if ranks.world == 1:
+        total = sum(weights[k] * v.mean() for k, v in terms.items())
+        value = float(total.detach())
+        means = {k: float(v.detach().mean()) for k, v in terms.items()}
+    else:  # this rank's share of the batch sum: the ranks' gradients add up to the single process's
+        total = sum(weights[k] * (v.sum() / batch) for k, v in terms.items())
+        sums = ranks.sum(torch.stack([v.detach().sum() for v in terms.values()]).to(torch.float64))
+        means = {k: float(s) / batch for k, s in zip(terms, sums)}
+        value = float(sum(weights[k] * means[k] for k in terms))
     if not math.isfinite(value):
-        raise _Diverged(f"the loss became {value} at step {step + 1}")
-    _check_blowup(recent, value, step + 1)
+        raise _Diverged(f"the loss became {value} at step {n}")
+    _check_blowup(recent, value, n)
     optimizer.zero_grad(set_to_none=True)
+    problem = None
     try:
         total.backward()
     except NotPositiveDefiniteError as exc:
-        raise _Diverged(f"training diverged at step {step + 1} (loss {value:.3g}, {exc}; more damping may help)") from None
+        problem = f"training diverged at step {n} (loss {value:.3g}, {exc}; more damping may help)"
     except FloatingPointError as exc:  # the layer's gradient overflows
-        raise _Diverged(f"training diverged at step {step + 1} (loss {value:.3g}): {exc}") from None
+        problem = f"training diverged at step {n} (loss {value:.3g}): {exc}"
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    problem = ranks.sum_gradients(params, problem)
+    if problem is not None:
+        raise _Diverged(problem)
     if config.clip_grad_norm is not None:
-        params = [p for g in optimizer.param_groups for p in g["params"]]
         torch.nn.utils.clip_grad_norm_(params, config.clip_grad_norm)
     optimizer.step()
     row = {"total": value}
-    row.update({k: float(v.detach().mean()) for k, v in terms.items() if k not in layer.curvature_only})
+    row.update({k: means[k] for k in terms if k not in layer.curvature_only})
     row.update({f"w_{k}": float(w) for k, w in weights.items()})
     steps = layer.last_steps
     if steps is not None:  # the step control: how many samples the trust region bounded, and their damping
-        row["step_bounded"] = float(steps.bounded.mean())
-        row["step_damping"] = float(np.median(steps.damping))
+        bounded, damping = ranks.concatenate(batch, steps.bounded, steps.damping)
+        row["step_bounded"] = float(bounded.mean())
+        row["step_damping"] = float(np.median(damping))
     return row
 
 
