@@ -1,6 +1,7 @@
 """MuJoCo against Drake (hydroelastic) on the same planned throws: success rates and the per-throw disagreement.
 
     .venv/bin/python benchmarks/engine_comparison.py --throws 100 --seed 0 --workers 2 --out comparison.jsonl
+    .venv/bin/python benchmarks/engine_comparison.py --off-axis     # a 4 m/s drop a few mm off the axis, both engines
 
 The shipped model plans ``--throws`` random throws (``sample_throws``, ``torch.Generator().manual_seed(seed)``);
 each is simulated by ``simulation.simulate(plan_i, engine=...)`` with the default ``ContactConfig()``
@@ -23,7 +24,7 @@ from bandprec_catching import simulation as sim_
 from bandprec_catching.planner import Catcher, Plan
 from bandprec_catching.scene import SceneConfig
 
-__all__ = ["features", "main"]
+__all__ = ["features", "main", "off_axis"]
 
 
 def features(result: sim_.SimulationResult, scene_config: SceneConfig, timestep: float) -> dict:
@@ -62,6 +63,30 @@ def _job(args: tuple[Plan, int, str]) -> dict:
     return {"throw": i, "engine": engine, "seconds": time.perf_counter() - start, **row}
 
 
+def off_axis(speed: float = 4.0, offsets: tuple[float, ...] = (0.0, 0.002, 0.004, 0.006, 0.01)) -> None:
+    """A ball falling at ``speed`` onto a static, level bat, its centre ``offsets`` m off the axis: each engine's
+    verdict, the first impact's duration, the rebound height above the seat and the sideways excursion."""
+    from bandprec_catching.hydroelastic import DrakeSimulator
+
+    scene, c = SceneConfig(), sim_.ContactConfig()
+    engines = {"mujoco": sim_.Simulator(scene, c), "drake": DrakeSimulator(scene, c)}
+    times = c.timestep * np.arange(int(round(0.3 / c.timestep)) + 1)
+    pos, rot = np.repeat(np.array([[1.0, 0.3, 0.0]]), len(times), axis=0), np.repeat(np.eye(3)[None], len(times), axis=0)
+    seat = pos[0] + [0.0, 0.0, scene.ball_height]
+    for off in offsets:
+        row = []
+        for name, sim in engines.items():
+            out = sim.drive(times, pos, rot, seat + [off, 0.0, 0.005], np.array([0.0, 0.0, -speed]), 0.1, seat, record=True)
+            rec, contact = out.recording, out.recording.contact
+            k0 = int(np.argmax(contact))
+            k1 = len(contact) if contact[k0:].all() else k0 + int(np.argmin(contact[k0:]))
+            first = "stays in contact" if k1 == len(contact) else f"first impact {1e3 * (k1 - k0) * c.timestep:.2f} ms"
+            rebound = 1e3 * (rec.ball[k1:, 2].max() - seat[2]) if k1 < len(contact) else 0.0
+            sideways = 1e3 * np.abs(rec.ball[:, 0] - seat[0]).max()
+            row.append(f"{name} {out.verdict}, {first}, rebound {rebound:.1f} mm, sideways {sideways:.1f} mm")
+        print(f"{1e3 * off:4.0f} mm off: " + " | ".join(row), flush=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run both engines on the throws and print the comparison."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -69,7 +94,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("engine_comparison.jsonl"))
+    parser.add_argument("--off-axis", action="store_true", help="only the off-axis drop (off_axis)")
     args = parser.parse_args(argv)
+    if args.off_axis:
+        off_axis()
+        return
     throws = sample_throws(args.throws, torch.Generator().manual_seed(args.seed)).numpy()
     plan = Catcher.load(None).plan(throws[:, :3], throws[:, 3:])
     rows: dict[str, dict[int, dict]] = {"mujoco": {}, "drake": {}}
