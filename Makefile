@@ -52,7 +52,7 @@ bench-crocoddyl: $(STAMP) $(CROC)/.installed
 	$(BIN)/python benchmarks/solve_speed.py
 	$(CROC)/bin/python benchmarks/crocoddyl_reach.py
 
-# docs/results.md from the trained runs (docs/catching.md lists how each is trained); ≈ 90 min.
+# docs/results.md from the trained runs (docs/catching.md lists how each is trained); ≈ 2 h.
 # The timing (the last script) wants an idle machine.
 SHIPPED := runs/catching
 # the model shipped before the step control, from the repository's history
@@ -71,6 +71,11 @@ results: $(STAMP) $(PREVIOUS)
 	$(BIN)/python benchmarks/optimality_gap.py $(SHIPPED) --states 200 --out docs/results.md
 	$(BIN)/python benchmarks/catching_simulation.py --model "ours (shipped)=$(SHIPPED)" \
 		--throws 1000 --grid-states 500 --sweep-throws 100 --sweep-models 1 --workers 2
+	$(BIN)/python benchmarks/catching_envelope.py --model "ours (shipped)=" \
+		--model "the paper's recipe as written=runs/catching_paper" \
+		--model "the previous shipped model (λ = 3)=$(PREVIOUS)" --throws 200 --compare-throws 100 --workers 2 \
+		--out docs/results.md
+	$(BIN)/python benchmarks/static_bat.py --out docs/results.md
 	$(BIN)/python benchmarks/catching_timing.py
 
 clean:
