@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/engine_comparison.py --throws 100 --seed 0 --workers 2 --out comparison.jsonl
     .venv/bin/python benchmarks/engine_comparison.py --off-axis     # a 4 m/s drop a few mm off the axis, both engines
+    .venv/bin/python benchmarks/engine_comparison.py --off-axis --friction 0 --engines mujoco   # ... with other settings
 
 The shipped model plans ``--throws`` random throws (``sample_throws``, ``torch.Generator().manual_seed(seed)``);
 each is simulated by ``simulation.simulate(plan_i, engine=...)`` with the default ``ContactConfig()``
@@ -63,19 +64,20 @@ def _job(args: tuple[Plan, int, str]) -> dict:
     return {"throw": i, "engine": engine, "seconds": time.perf_counter() - start, **row}
 
 
-def off_axis(speed: float = 4.0, offsets: tuple[float, ...] = (0.0, 0.002, 0.004, 0.006, 0.01)) -> None:
+def off_axis(
+    contact: sim_.ContactConfig | None = None, engines: tuple[str, ...] = sim_.ENGINES, speed: float = 4.0,
+    offsets: tuple[float, ...] = (0.0, 0.002, 0.004, 0.006, 0.01),
+) -> None:
     """A ball falling at ``speed`` onto a static, level bat, its centre ``offsets`` m off the axis: each engine's
     verdict, the first impact's duration, the rebound height above the seat and the sideways excursion."""
-    from bandprec_catching.hydroelastic import DrakeSimulator
-
-    scene, c = SceneConfig(), sim_.ContactConfig()
-    engines = {"mujoco": sim_.Simulator(scene, c), "drake": DrakeSimulator(scene, c)}
+    scene, c = SceneConfig(), contact or sim_.ContactConfig()
+    sims = {name: sim_.make_simulator(name, scene, c) for name in engines}
     times = c.timestep * np.arange(int(round(0.3 / c.timestep)) + 1)
     pos, rot = np.repeat(np.array([[1.0, 0.3, 0.0]]), len(times), axis=0), np.repeat(np.eye(3)[None], len(times), axis=0)
     seat = pos[0] + [0.0, 0.0, scene.ball_height]
     for off in offsets:
         row = []
-        for name, sim in engines.items():
+        for name, sim in sims.items():
             out = sim.drive(times, pos, rot, seat + [off, 0.0, 0.005], np.array([0.0, 0.0, -speed]), 0.1, seat, record=True)
             rec, contact = out.recording, out.recording.contact
             k0 = int(np.argmax(contact))
@@ -95,9 +97,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("engine_comparison.jsonl"))
     parser.add_argument("--off-axis", action="store_true", help="only the off-axis drop (off_axis)")
+    parser.add_argument("--restitution", type=float, default=sim_.ContactConfig().restitution, help="with --off-axis")
+    parser.add_argument("--friction", type=float, default=sim_.ContactConfig().friction, help="with --off-axis")
+    parser.add_argument("--engines", default=",".join(sim_.ENGINES), help="with --off-axis: comma-separated")
     args = parser.parse_args(argv)
     if args.off_axis:
-        off_axis()
+        contact = sim_.ContactConfig(restitution=args.restitution, friction=args.friction)
+        off_axis(contact, tuple(args.engines.split(",")))
         return
     throws = sample_throws(args.throws, torch.Generator().manual_seed(args.seed)).numpy()
     plan = Catcher.load(None).plan(throws[:, :3], throws[:, 3:])
