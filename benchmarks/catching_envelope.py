@@ -7,8 +7,9 @@ The first model's plans (random throws from the training distribution, seed 0, o
 simulated in every one of the 26 cells of ``envelope.default_envelope()`` with ``--throws`` throws,
 the others with ``--compare-throws``. Written: the worst cell of every model, the first model's table,
 its worst cell's failure modes, a plot of how many cells catch a throw against the impact speed and the
-bat's tilt at the planned catch (docs/img/envelope_speed_tilt.png), and GIFs of a throw caught in every
-cell and of one lost in the worst (docs/img/envelope_caught.gif, envelope_lost.gif).
+bat's tilt at the planned catch (docs/img/envelope_speed_tilt.png), and GIFs of the first throw caught in
+the default cell and lost in the worst (docs/img/envelope_caught.gif, envelope_lost.gif; ``--gifs-only
+CELL`` makes only these, for default_envelope()[CELL]).
 """
 
 from __future__ import annotations
@@ -61,6 +62,32 @@ def progress(label: str):
     return report
 
 
+def write_gifs(plan: Plan, i: int, worst: env.Cell, engine: str) -> list[str]:
+    """GIFs of throw ``i`` in the default cell and in ``worst``; their Markdown lines."""
+    lines = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, cell in (("envelope_caught.gif", env.Cell()), ("envelope_lost.gif", worst)):
+            one = sim.subset(plan, np.array([i]))
+            rec = sim.simulate(one, cell.contact(), cell.scene(plan.scene), record=True, engine=engine)
+            path = animate(one, 0, rec.recordings[0], Path(tmp) / name, cell.scene(plan.scene))
+            shutil.copyfile(path, IMG / name)
+            lines.append(f"![{name}](img/{name}) throw {i}, {cell.label}: {rec.verdict[0]}")
+    return lines
+
+
+def gifs_only(catcher: Catcher, throws: int, worst: env.Cell, engine: str) -> None:
+    """The GIFs alone: the first throw caught in the default cell and lost in ``worst``."""
+    plan = plan_throws(catcher, throws)
+    for i in range(len(plan.q)):
+        one = sim.subset(plan, np.array([i]))
+        if sim.simulate(one, engine=engine).verdict[0] == sim.CAUGHT and sim.simulate(
+            one, worst.contact(), worst.scene(plan.scene), engine=engine
+        ).verdict[0] != sim.CAUGHT:
+            print("\n".join(write_gifs(plan, i, worst, engine)))
+            return
+    print("no throw is caught in the default cell and lost in the other")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", action="append", required=True, metavar="LABEL=PATH")
@@ -69,8 +96,14 @@ def main() -> None:
     parser.add_argument("--engine", choices=sim.ENGINES, default="mujoco")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", help="write the section envelope into this Markdown page")
+    parser.add_argument("--gifs-only", type=int, metavar="CELL", help="only the GIFs: the first throw caught in the "
+                        "default cell and lost in default_envelope()[CELL] (the first model, --throws throws)")
     args = parser.parse_args()
     cells = env.default_envelope()
+    if args.gifs_only is not None:
+        label, _, path = args.model[0].rpartition("=")
+        gifs_only(Catcher.load(path or None), args.throws, cells[args.gifs_only], args.engine)
+        return
     rows, first = [], None
     t0 = time.perf_counter()
     models = []
@@ -109,21 +142,8 @@ def main() -> None:
     fig.tight_layout()
     save_figure(fig, IMG / "envelope_speed_tilt.png")
 
-    everywhere = np.nonzero(result.caught_everywhere())[0]
-    lost = np.nonzero((worst.verdict != sim.CAUGHT) & (default.verdict == sim.CAUGHT))[0]
-    if not len(lost):
-        lost = np.nonzero(worst.verdict != sim.CAUGHT)[0]
-    gifs = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for name, pick, cell in (("envelope_caught.gif", everywhere, env.Cell()), ("envelope_lost.gif", lost, cells[worst_k])):
-            if not len(pick):
-                continue
-            i = int(pick[0])
-            one = sim.subset(plan, np.array([i]))
-            rec = sim.simulate(one, cell.contact(), cell.scene(plan.scene), record=True, engine=args.engine)
-            path = animate(one, 0, rec.recordings[0], Path(tmp) / name, cell.scene(plan.scene))
-            shutil.copyfile(path, IMG / name)
-            gifs.append(f"![{name}](img/{name}) throw {i}, {cell.label}: {rec.verdict[0]}")
+    pair = np.nonzero((worst.verdict != sim.CAUGHT) & (default.verdict == sim.CAUGHT))[0]
+    gifs = write_gifs(plan, int(pair[0]), cells[worst_k], args.engine) if len(pair) else []
 
     bounced = worst.verdict == sim.BOUNCED
     lines = [

@@ -75,7 +75,8 @@ def make_simulator(engine: str, scene_config: SceneConfig, contact: ContactConfi
     raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
 
 
-#: Throws per job of a parallel simulation (and per progress report).
+#: Throws per job of a parallel simulation (and per progress report) in MuJoCo; Drake's throws (tens of
+#: seconds each) go one per job, well within a worker's reply timeout.
 CHUNK = 25
 
 #: Progress callback: (throws simulated so far, throws in all).
@@ -117,7 +118,8 @@ def simulate_settings(
         raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
     n = len(plan.q)
     served = plan.ok if plan.served is None else plan.served  # plans that are not ok are simulated too
-    chunks = [np.arange(i, min(i + CHUNK, n)) for i in range(0, n, CHUNK)]
+    size = CHUNK if engine == "mujoco" else 1
+    chunks = [np.arange(i, min(i + size, n)) for i in range(0, n, size)]
     jobs = [
         (subset(plan, idx), served[idx], contact, plan.scene if scene is None else scene, record, engine)
         for contact, scene in settings for idx in chunks
