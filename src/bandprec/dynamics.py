@@ -1,4 +1,10 @@
-"""Batched inverse dynamics τ(q, q̇, q̈) and its analytic partial derivatives, from Pinocchio (eq. 7)."""
+"""Batched inverse dynamics τ(q, q̇, q̈) and its analytic partial derivatives, from Pinocchio (eq. 7).
+
+Two paths compute the same numbers (bit for bit on the robots tested): the compiled kernels of
+:mod:`bandprec.kernels` (the default where they are built: threads over the batch, the GIL
+released), and the Python reference path (``rneaInParallel`` and one ``computeRNEADerivatives``
+call per state from Python), which ``BANDPREC_KERNELS=python`` forces.
+"""
 
 from __future__ import annotations
 
@@ -7,13 +13,15 @@ import os
 import numpy as np
 import pinocchio as pin
 
+from . import kernels
 from .robot import Robot
 
 __all__ = ["default_threads", "torque", "torque_derivatives"]
 
 
 def default_threads() -> int:
-    """Threads for ``rneaInParallel``: ``BANDPREC_THREADS`` if set, else the number of usable cores."""
+    """Threads of the dynamics (the compiled kernels' own, or ``rneaInParallel``'s): ``BANDPREC_THREADS`` if set,
+    else the number of usable cores (data-parallel ranks set ``BANDPREC_THREADS`` to their share)."""
     env = os.environ.get("BANDPREC_THREADS")
     if env:
         try:
@@ -26,23 +34,48 @@ def default_threads() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+def _threads(threads: int | None) -> int:
+    if threads is None:
+        return default_threads()
+    if isinstance(threads, bool) or int(threads) != threads or threads < 1:
+        raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    return int(threads)
+
+
+def _states(q: np.ndarray, v: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, ...]:
+    return tuple(np.ascontiguousarray(x, dtype=np.float64) for x in (q, v, a))
+
+
 def torque(robot: Robot, q: np.ndarray, v: np.ndarray, a: np.ndarray, *, threads: int | None = None) -> np.ndarray:
-    """τ = RNEA(q, v, a) + armature ⊙ a for ``[N, D]`` arrays, through ``rneaInParallel``: ``[N, D]``."""
-    n = threads or default_threads()
+    """τ = RNEA(q, v, a) + armature ⊙ a for ``[N, D]`` arrays: ``[N, D]`` (``threads``: default :func:`default_threads`)."""
+    n = _threads(threads)
+    q, v, a = _states(q, v, a)
     out = np.empty(q.shape, order="C")
+    k = kernels.kernel(robot)
+    if k is not None:
+        k.rnea(q, v, a, out, n)
+        return out
     # [N, D] C-contiguous transposed is the [D, N] column-major layout Pinocchio expects: no copies.
-    pin.rneaInParallel(n, robot.model_pool(n), *(np.ascontiguousarray(x).T for x in (q, v, a)), out.T)
+    pin.rneaInParallel(n, robot.model_pool(n), q.T, v.T, a.T, out.T)
     return out
 
 
-def torque_derivatives(robot: Robot, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+def torque_derivatives(
+    robot: Robot, q: np.ndarray, v: np.ndarray, a: np.ndarray, *, threads: int | None = None
+) -> np.ndarray:
     """∂τ/∂q, ∂τ/∂v, ∂τ/∂a (= M + diag(armature)) for ``[N, D]`` arrays: ``[N, 3, D, D]``.
 
-    One ``computeRNEADerivatives`` call per state (Pinocchio has no batched version).
+    Compiled: ``threads`` threads over the batch, the GIL released. Python reference: one
+    ``computeRNEADerivatives`` call per state (Pinocchio has no batched version), ``threads`` unused.
     """
-    model, data = robot.model, robot.data
-    derivatives = pin.computeRNEADerivatives
+    n = _threads(threads)
+    model = robot.model
     out = np.empty((q.shape[0], 3, model.nv, model.nv))
+    k = kernels.kernel(robot)
+    if k is not None:
+        k.rnea_derivatives(*_states(q, v, a), out, n)
+        return out
+    data, derivatives = robot.data, pin.computeRNEADerivatives
     for i, (qi, vi, ai) in enumerate(zip(q, v, a)):
         out[i] = derivatives(model, data, qi, vi, ai)
     return out

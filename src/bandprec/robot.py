@@ -129,6 +129,7 @@ class Robot:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         del state["data"], state["_pool"]  # scratch space, rebuilt on unpickling
+        state.pop("_kernel", None)  # the compiled kernel (bandprec.kernels), made again on first use
         return state
 
     def __setstate__(self, state: dict) -> None:
