@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import sys
+import sysconfig
 from pathlib import Path
 
 from setuptools import Extension, setup
@@ -32,6 +33,12 @@ def _find(relative: str) -> Path:
         if (prefix / relative).exists():
             return prefix
     raise RuntimeError(f"bandprec._kernels: no cmeel.prefix on sys.path holds {relative} (see [build-system] in pyproject.toml)")
+
+
+def _run_paths() -> list[str]:
+    """Where the installed extension finds libpinocchio_default: beside it, and in the target environment."""
+    target = str(Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "lib")
+    return ["$ORIGIN/../cmeel.prefix/lib", *([target] if "$" not in target else [])]
 
 
 def _extension() -> Extension:
@@ -58,8 +65,9 @@ def _extension() -> Extension:
         ],
         extra_compile_args=["-std=c++17", "-O3", "-g0", "-fvisibility=hidden", "-Wno-deprecated-declarations"],
         # installed: site-packages/bandprec/_kernels*.so beside site-packages/cmeel.prefix/lib; in place (an
-        # editable install) bandprec.kernels imports pinocchio first, which has loaded the library already
-        extra_link_args=["-Wl,-rpath,$ORIGIN/../cmeel.prefix/lib", "-pthread"],
+        # editable install) the target environment's (an isolated build keeps its sys.prefix); and in any case
+        # bandprec.kernels imports pinocchio first, which has loaded the library already
+        extra_link_args=[*(f"-Wl,-rpath,{path}" for path in _run_paths()), "-pthread"],
         language="c++",
         optional=os.environ.get("BANDPREC_REQUIRE_KERNELS") != "1",
     )

@@ -4,28 +4,26 @@
 
 The floor is the loop of B·(T+1) ``pinocchio.computeRNEADerivatives`` calls from Python
 on the layer's own states, with no copies: what any Python-side use of Pinocchio's
-analytic derivatives pays at least. All timings are medians of interleaved repeats in
-one process, so that the ratios compare like with like on a noisy machine.
+analytic derivatives pays at least. Every case runs on both paths of :mod:`bandprec.dynamics`:
+the compiled kernels (the default where built) and the Python reference
+(``BANDPREC_KERNELS=python``). All timings are medians of interleaved repeats in one
+process, so that the ratios compare like with like on a noisy machine. The script imports
+torch before bandprec and sets no OpenMP variable: the settings a user gets.
 """
 
 from __future__ import annotations
 
+import argparse
 import os
+import platform
+import time
 
-# Idle OpenMP threads (Pinocchio's and PyTorch's) otherwise spin for milliseconds on the
-# core that the derivative worker needs; the bandprec command sets the same default.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import numpy as np
+import pinocchio as pin
+import torch
 
-import argparse  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
-
-import numpy as np  # noqa: E402
-import pinocchio as pin  # noqa: E402
-import torch  # noqa: E402
-
-import bandprec  # noqa: E402
-from bandprec import ResidualContext, robots  # noqa: E402
+import bandprec
+from bandprec import ResidualContext, kernels, robots
 
 HOME = np.array([0.0, -1.57, 1.57, 0.0, 1.57, 0.0])
 
@@ -67,10 +65,19 @@ def main() -> None:
         for i in range(qs.shape[0]):
             pin.computeRNEADerivatives(model, data, qs[i], vs[i], as_[i])
 
-    layers = {w: bandprec.DynamicsLayer(robot, dt=dt, workers=w) for w in (0, 1)}
-    # the original op's backward, H⁻¹g with no step control, beside the default's trust-region step and its check
-    plain = {w: bandprec.DynamicsLayer(robot, dt=dt, workers=w, trust_region=None) for w in (0, 1)}
+    paths = ["compiled", "python"] if kernels.available() else ["python"]
+    # the default layer (step control on) and the original op's backward, H⁻¹g with no step control
+    layers = {
+        (path, w, tr): bandprec.DynamicsLayer(robot, dt=dt, workers=w, **({} if tr else {"trust_region": None}))
+        for path in paths for w in (0, 1) for tr in (True, False)
+    }
 
+    def on_path(path, fn):
+        def run() -> None:  # helper processes read the variable when they start (in the warm-up)
+            os.environ["BANDPREC_KERNELS"] = path
+            fn()
+
+        return run
     def forward(layer):
         def run() -> None:
             with torch.no_grad():
@@ -88,11 +95,14 @@ def main() -> None:
         return run
 
     cases = {"floor": floor}
-    for w, layer in layers.items():
-        cases[f"forward (workers={w})"] = forward(layer)
-        cases[f"forward+backward (workers={w})"] = forward_backward(layer)
-    for w, layer in plain.items():
-        cases[f"forward+backward, no step control (workers={w})"] = forward_backward(layer)
+    for path in paths:
+        cases[f"forward, {path}"] = on_path(path, forward(layers[path, 0, True]))
+        for w in (0, 1):
+            cases[f"forward+backward, {path} (workers={w})"] = on_path(path, forward_backward(layers[path, w, True]))
+        for w in (0, 1):
+            cases[f"forward+backward, no step control, {path} (workers={w})"] = on_path(
+                path, forward_backward(layers[path, w, False])
+            )
     for fn in cases.values():  # warm-up: starts the worker process, fills caches
         fn()
     results: dict[str, list[float]] = {k: [] for k in cases}
@@ -104,10 +114,12 @@ def main() -> None:
     print(f"UR10, B = {args.batch}, T = {args.knots}: {qs.shape[0]} states; {platform.processor() or platform.machine()}, "
           f"torch {torch.__version__}, pinocchio {pin.__version__}, {torch.get_num_threads()} torch threads, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
-    print(f"{'case':50s} {'median ms':>10s} {'× floor':>8s}")
+    print(f"compiled kernels: {'built' if kernels.available() else kernels.why_unavailable()}; "
+          f"{bandprec.dynamics.default_threads()} kernel threads (BANDPREC_THREADS={os.environ.get('BANDPREC_THREADS')})")
+    print(f"{'case':58s} {'median ms':>10s} {'× floor':>8s}")
     for name, ms in med.items():
-        print(f"{name:50s} {ms:10.2f} {ms / med['floor']:8.2f}")
-    for layer in [*layers.values(), *plain.values()]:
+        print(f"{name:58s} {ms:10.2f} {ms / med['floor']:8.2f}")
+    for layer in layers.values():
         layer.close()
 
 

@@ -14,7 +14,7 @@ import sys as _sys
 if "torch" not in _sys.modules and "pinocchio" not in _sys.modules:
     _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from . import band, dynamics, errors, metrics, robots, schedule, stencil, tasks, workers
+from . import band, dynamics, errors, kernels, metrics, robots, schedule, stencil, tasks, workers
 from .band import NotPositiveDefiniteError
 from .errors import BandprecError, CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError
 from .kinematics import Kinematics
@@ -70,6 +70,7 @@ __all__ = [
     "default_residuals",
     "dynamics",
     "errors",
+    "kernels",
     "load_task",
     "metrics",
     "register_task",
