@@ -134,7 +134,8 @@ class DynamicsLayer(nn.Module):
             original op) or ``"exact"`` (the plain gradient Σ_k w_k ∂L_k/∂q_start).
         precondition: if false, the backward returns the plain gradient
             Σ_k w_k ∇L_k + g (the same loss, no H⁻¹), to measure what H⁻¹ is worth.
-        threads: threads for Pinocchio's ``rneaInParallel`` (default: usable cores).
+        threads: threads of the dynamics (the compiled kernels' own over the batch, or ``rneaInParallel``'s on
+            the Python path; default: ``BANDPREC_THREADS``, else the usable cores; :mod:`bandprec.kernels`).
         workers: helper processes that take shares of the batch in the backward
             (0: all in this process; at most :func:`bandprec.workers.max_workers`); see
             :mod:`bandprec.workers`, also for what happens when a helper fails.

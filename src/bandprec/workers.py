@@ -1,7 +1,9 @@
 """Helper processes that take shares of the batch in the layer's backward.
 
-Pinocchio holds the GIL and has no batched ``computeRNEADerivatives``, so the backward of
-one process is bound to one core. The preconditioned gradient of sample b depends on
+On the Python reference path Pinocchio holds the GIL and has no batched
+``computeRNEADerivatives``, so the backward of one process is bound to one core (the compiled
+kernels of :mod:`bandprec.kernels` thread the derivatives themselves; the rest of the backward,
+assembly and solves, still runs in one process). The preconditioned gradient of sample b depends on
 sample b alone, so the batch splits cleanly: each helper process computes the backward
 of a contiguous share of the samples (recomputing its torques), the calling process the
 last share. The results equal the single-process ones bit for bit.
