@@ -84,7 +84,7 @@ def test_kernel_releases_the_gil():
     k = kernels.kernel(robot)
     assert k is not None
     rng = np.random.default_rng(0)
-    n = 20_000
+    n = 40_000  # ≈ 0.1–0.3 s per call
     q, v, a = (rng.standard_normal((n, 6)) for _ in range(3))
     spans: list[tuple[float, float]] = []
 
@@ -152,3 +152,16 @@ def test_robot_pickles_without_its_kernel():
     assert "_kernel" not in again.__dict__
     q = np.full((2, 6), 0.3)
     np.testing.assert_array_equal(dynamics.torque(again, q, q, q), dynamics.torque(robot, q, q, q))
+
+
+def test_without_the_extension(monkeypatch):
+    """An install without the extension (no compiler) runs the Python path; BANDPREC_KERNELS=compiled says why."""
+    monkeypatch.setattr(kernels, "_kernels", None)
+    monkeypatch.setattr(kernels, "_IMPORT_ERROR", "bandprec._kernels could not be imported (No module named x)")
+    robot = robots.ur10()
+    assert not kernels.available() and not kernels.use_compiled(robot)
+    q = np.full((3, 6), 0.2)
+    assert_close(dynamics.torque(robot, q, q, q), dynamics.torque(ROBOTS["ur10"], q, q, q))
+    monkeypatch.setenv("BANDPREC_KERNELS", "compiled")
+    with pytest.raises(kernels.KernelError, match="could not be imported"):
+        dynamics.torque_derivatives(robot, q, q, q)
