@@ -9,8 +9,9 @@ import os as _os
 import sys as _sys
 
 # Idle OpenMP threads (PyTorch's, Pinocchio's) otherwise spin for milliseconds after each
-# parallel region and steal the core that the layer's worker process needs. OpenMP reads
-# this once, when torch or pinocchio is first imported: so only then, and only unless set.
+# parallel region and steal cores. OpenMP reads this once, when torch or pinocchio is first
+# imported: so only then, and only unless set. The layer does not depend on it (its torch
+# products run on one thread, the compiled kernels use no OpenMP); the rest of a step may.
 if "torch" not in _sys.modules and "pinocchio" not in _sys.modules:
     _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 

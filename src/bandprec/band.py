@@ -10,7 +10,8 @@ Fortran order, so the solve needs no copy. No dense (n·d)² matrix is ever form
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import scipy.linalg.lapack as lapack
@@ -71,11 +72,33 @@ def _row_range(first: int, slot: int, rows: int, n: int) -> tuple[int, int]:
     return max(0, -first - slot), min(rows, n - first - slot)
 
 
+@contextlib.contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """torch's intra-op threads set to one, and back: its small products gain nothing from a parallel region,
+    and each region leaves OpenMP threads spinning on the cores the rest of the backward needs (unless
+    ``OMP_WAIT_POLICY=PASSIVE`` was set before torch loaded)."""
+    before = torch.get_num_threads()
+    if before == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def gauss_newton(stencils: Sequence[Stencil], n: int) -> np.ndarray:
     """H_b = Σ Σ_t J_tᵀ diag(w_b,t) J_t over the stencils, in band storage ``[B, n·d, S·d]`` (eq. 14).
 
-    S is the widest stencil; each stencil is (blocks, weights, first).
+    S is the widest stencil; each stencil is (blocks, weights, first). torch computes the products on one
+    thread (:func:`_one_torch_thread`).
     """
+    with _one_torch_thread():
+        return _gauss_newton(stencils, n)
+
+
+def _gauss_newton(stencils: Sequence[Stencil], n: int) -> np.ndarray:
     bsz, d = _check(stencils, "weights")
     s_max = max(blocks.shape[3] for blocks, _, _ in stencils)
     # cols[b, k, δ, i, j] = H[(k + δ)·d + i, k·d + j]: the block column of knot k, plus one
