@@ -29,7 +29,7 @@ import bandprec
 from bandprec import train as tr
 from bandprec.config import TrainConfig
 from bandprec.errors import CheckpointError, CorruptFileError
-from bandprec.rundir import load_checkpoint, load_run, save_atomic
+from bandprec.rundir import FORMAT, load_checkpoint, load_run, save_atomic
 
 SETTINGS = settings(max_examples=examples(10), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -240,3 +240,17 @@ def test_files_without_crcs_or_in_torchs_legacy_format_still_load(toy_run, tmp_p
     finally:
         serialization.save.compute_crc32 = True
     assert same(load_checkpoint(tmp_path / "no_crc.pt"), state)
+
+
+def test_a_damaged_zip64_locator_is_refused(tmp_path):
+    """A flipped byte can make the ZIP64 end locator claim several disks; Python's own zipfile.is_zipfile
+    then raises BadZipFile (found by the damage search above): a CheckpointError naming the file instead."""
+    import struct
+
+    path = tmp_path / "model.pt"
+    torch.save({"format": FORMAT, "x": torch.ones(3)}, path)
+    data = path.read_bytes()
+    locator = struct.pack("<4sIQI", b"PK\x06\x07", 0, 0, 2)  # signature, disk, offset, disks = 2
+    path.write_bytes(data[:-42] + locator + data[-22:])
+    with pytest.raises(CheckpointError, match=str(path)):
+        load_checkpoint(path)

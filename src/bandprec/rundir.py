@@ -187,10 +187,11 @@ def _check_records(path: Path) -> None:
     model) would load as other weights, and a damaged pickle would reach the unpickler. A record with CRC 0 was
     saved without one (torch's ``compute_crc32 = False``) and is left to the checksum; a file that is no zip
     archive (torch's legacy format, or one too damaged to find its directory) is left to ``torch.load``."""
-    if not zipfile.is_zipfile(path):
-        return
     name = None
     try:
+        # inside the try: is_zipfile itself raises BadZipFile for a damaged ZIP64 locator (Python 3.11)
+        if not zipfile.is_zipfile(path):
+            return
         with zipfile.ZipFile(path) as archive:
             for info in archive.infolist():
                 if info.CRC == 0:
