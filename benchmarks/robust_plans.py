@@ -8,8 +8,8 @@ which minimizes the test loss (docs/results.md, "Optimality gap") with two chang
 target at the catch is (c_h v_x, c_h v_y, c_v v_z) of the ball's velocity v instead of c_v v (eq. 17),
 and the bat axis is set against the ball's velocity relative to that target, so the impact stays along
 the axis (eq. 18); with ``--rebound-weight`` w > 0 the post-impact terms of ``loss.rebound`` are added
-(w · rebound_position + 0.033 w · rebound_rotation, the eqs. 16/18 weight ratio). The optima, unrefined,
-are simulated in MuJoCo in the envelope's 18 contact cells (cone × restitution × friction). Printed: the
+(w · rebound_position + 0.033 w · rebound_rotation, the eqs. 16/18 weight ratio). The optima, unrefined
+(refined our way with ``--refine``), are simulated in MuJoCo in the envelope's 18 contact cells (cone × restitution × friction). Printed: the
 relative impact speed, the bat's speed and tilt at the catch, the limits, and the rate per cell.
 """
 
@@ -25,6 +25,7 @@ from bandprec_catching import loss
 from bandprec_catching.ball import sample_throws
 from bandprec_catching.interpolation import at_time
 from bandprec_catching.planner import Catcher
+from bandprec_catching.refinement import kinematic_correction
 
 import bandprec
 
@@ -38,6 +39,7 @@ def main() -> None:
     parser.add_argument("--rebound-restitution", type=float, default=0.4)
     parser.add_argument("--iterations", type=int, default=150)
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--refine", action="store_true", help="our kinematic refinement of the optima before simulating")
     args = parser.parse_args()
     catcher = Catcher.load()
     task, model = catcher.task, catcher.model
@@ -73,6 +75,8 @@ def main() -> None:
         max_iterations=args.iterations, tolerance=1e-9,
     )
     q = torch.from_numpy(solution.q)
+    if args.refine:
+        q = kinematic_correction(task.geometry, bandprec.Trajectory(q, start, extras)).q
     qc, qdc = at_time(q, start, extras["t_catch"], dt)
     velocity, _ = kin.velocity(qc, qdc, frame)
     position, rotation = kin.placement(qc, frame)
@@ -80,12 +84,13 @@ def main() -> None:
     tilt = torch.rad2deg(torch.acos(rotation[..., 2, 2].clamp(-1, 1)))
     torque, speed = task.limit_ratios(bandprec.Trajectory(q, start, extras))
     error = (position - extras["p_catch"]).norm(dim=-1) * 1e3
-    print(f"c_h {args.horizontal}, c_v {args.vertical}, rebound weight {args.rebound_weight}: solved in "
+    print(f"c_h {args.horizontal}, c_v {args.vertical}, rebound weight {args.rebound_weight}, "
+          f"{'refined' if args.refine else 'unrefined'}: solved in "
           f"{time.perf_counter() - t0:.0f} s; at the catch: relative speed {relative.mean():.2f} m/s, bat speed "
           f"{velocity.norm(dim=-1).mean():.2f} m/s, tilt {tilt.mean():.1f}°, catch error {error.mean():.1f} mm; "
           f"peak torque {torque.max():.2f}, peak velocity {speed.max():.2f} of the limits")
     p = throws.numpy()
-    plan = dataclasses.replace(catcher.plan(p[:, :3], p[:, 3:]), q=solution.q)
+    plan = dataclasses.replace(catcher.plan(p[:, :3], p[:, 3:]), q=q.numpy())
     cells = [c for c in env.default_envelope() if c.r_ball is None and not c.bat_delay]
     result = env.simulate_envelope(plan, cells, workers=args.workers)
     for cell, r in zip(cells, result.results):

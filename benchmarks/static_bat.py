@@ -6,7 +6,7 @@ The bat (the ring of docs/simulation.md) stands still, tilted about the world x 
 starts 20 mm above its seat on the axis and moves at ``speed`` along the axis into it; the bat
 holds still for 1 s after the impact (the verdicts of ``driver.drive``, 0.5 s hold). Each row
 gives, per speed and tilt, in how many of the envelope's 18 contact cells (cone × restitution ×
-friction, ``envelope.default_envelope``) the ball is caught.
+friction, ``envelope.default_envelope``) the ball is caught; docs/img/static_bat.png plots it.
 """
 
 from __future__ import annotations
@@ -22,10 +22,13 @@ from bandprec_catching import envelope as env
 from bandprec_catching import simulation as sim
 from scipy.spatial.transform import Rotation
 
+from bandprec.plots import pyplot, save_figure
+
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402
 
 SCENE = SceneConfig()
+IMG = Path(__file__).resolve().parent.parent / "docs" / "img" / "static_bat.png"
 
 
 def axial_impact(contact: sim.ContactConfig, tilt_deg: float, speed: float) -> str:
@@ -63,14 +66,28 @@ def main() -> None:
         f"| tilt | {header} | lost in (at {args.speeds[-1]:g} m/s) |",
         "|---|" + "---|" * len(args.speeds) + "---|",
     ]
-    for tilt in args.tilts:
+    table = np.zeros((len(args.tilts), len(args.speeds)))
+    for row, tilt in enumerate(args.tilts):
         counts, lost = [], []
         for speed in args.speeds:
             verdicts = [axial_impact(c.contact(), tilt, speed) for c in cells]
             counts.append(sum(v == sim.CAUGHT for v in verdicts))
             lost = [c.label for c, v in zip(cells, verdicts) if v != sim.CAUGHT]
+        table[row] = counts
         lines.append(f"| {tilt:g}° | " + " | ".join(f"{n}/{len(cells)}" for n in counts) + f" | {'; '.join(lost) or '–'} |")
         print(lines[-1], flush=True)
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for col, speed in enumerate(args.speeds):
+        ax.plot(args.tilts, 100 * table[:, col] / len(cells), marker="o", label=f"{speed:g} m/s along the axis")
+    ax.set_xlabel("bat tilt from the vertical (°)")
+    ax.set_ylabel(f"contact cells (of {len(cells)}) that catch, %")
+    ax.set_ylim(0, 105)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    save_figure(fig, IMG)
+    lines += ["", f"![success against tilt and impact speed](img/{IMG.name})"]
     text = "\n".join(lines)
     print(text)
     if args.out:
