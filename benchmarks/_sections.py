@@ -22,3 +22,18 @@ def write_section(path: str | Path, name: str, body: str, title: str = "") -> st
         page = page.rstrip("\n") + ("\n\n" if page.strip() else "") + block
     path.write_text(page)
     return page
+
+
+def publish(lines: list[str], out: str | Path | None, name: str) -> str:
+    """Print the section ``lines`` and, with ``out``, write it into that page as section ``name``; returns its text."""
+    text = "\n".join(lines)
+    print(text)
+    if out:
+        write_section(out, name, text)
+    return text
+
+
+def heading(title: str, script: str, arguments: str, out: str | Path | None) -> list[str]:
+    """A section's first lines: its title and the command that regenerates it."""
+    command = f"    .venv/bin/python benchmarks/{script} {arguments}" + (f" --out {out}" if out else "")
+    return [f"## {title}", "", "Regenerate with", "", command, ""]

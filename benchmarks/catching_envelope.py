@@ -33,7 +33,7 @@ from bandprec_catching.planner import Catcher, Plan
 from bandprec.plots import pyplot, save_figure
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _sections import write_section  # noqa: E402
+from _sections import heading, publish  # noqa: E402
 
 IMG = Path(__file__).resolve().parent.parent / "docs" / "img"
 
@@ -146,15 +146,10 @@ def main() -> None:
     gifs = write_gifs(plan, int(pair[0]), cells[worst_k], args.engine) if len(pair) else []
 
     bounced = worst.verdict == sim.BOUNCED
+    arguments = (" ".join(f'--model "{m}"' for m in args.model)
+                 + f" --throws {args.throws} --compare-throws {args.compare_throws} --engine {args.engine}")
     lines = [
-        "## Robustness over the envelope of contact models",
-        "",
-        "Regenerate with",
-        "",
-        "    .venv/bin/python benchmarks/catching_envelope.py " + " ".join(f'--model "{m}"' for m in args.model)
-        + f" --throws {args.throws} --compare-throws {args.compare_throws} --engine {args.engine}"
-        + (f" --out {args.out}" if args.out else ""),
-        "",
+        *heading("Robustness over the envelope of contact models", "catching_envelope.py", arguments, args.out),
         f"Random throws from the training distribution (seed 0), our refinement, {args.engine}, every cell of the "
         f"declared envelope ({len(cells)} cells, docs/simulation.md). The headline is the worst cell. "
         f"{seconds:.0f} s on {platform.machine()}, {args.workers} processes.",
@@ -179,10 +174,7 @@ def main() -> None:
         "",
         *[g + "\n" for g in gifs],
     ]
-    text = "\n".join(lines)
-    print(text)
-    if args.out:
-        write_section(args.out, "envelope", text)
+    publish(lines, args.out, "envelope")
 
 
 if __name__ == "__main__":

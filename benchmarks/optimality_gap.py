@@ -30,7 +30,7 @@ from bandprec_catching.planner import Catcher
 import bandprec
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _sections import write_section  # noqa: E402
+from _sections import publish  # noqa: E402
 
 GRID = (10, 10, 5, 10, 5, 2)
 
@@ -100,10 +100,7 @@ def main() -> None:
         f"| trajectories over a torque limit | {int((tq_net > 1).sum())} | {int((tq_opt > 1).sum())} |",
         f"| trajectories over a velocity limit | {int((v_net > 1).sum())} | {int((v_opt > 1).sum())} |",
     ]
-    text = "\n".join(lines)
-    print(text)
-    if args.out:
-        write_section(args.out, "optimality-gap", text)
+    publish(lines, args.out, "optimality-gap")
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 from bandprec.plots import pyplot, save_figure
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _sections import write_section  # noqa: E402
+from _sections import heading, publish  # noqa: E402
 
 SCENE = SceneConfig()
 IMG = Path(__file__).resolve().parent.parent / "docs" / "img" / "static_bat.png"
@@ -52,14 +52,9 @@ def main() -> None:
     args = parser.parse_args()
     cells = [c for c in env.default_envelope() if c.r_ball is None and not c.bat_delay]
     header = " | ".join(f"{s:g} m/s" for s in args.speeds)
+    arguments = "--tilts " + " ".join(f"{t:g}" for t in args.tilts) + " --speeds " + " ".join(f"{s:g}" for s in args.speeds)
     lines = [
-        "## What makes a catch robust: axial impacts on a static bat",
-        "",
-        "Regenerate with",
-        "",
-        "    .venv/bin/python benchmarks/static_bat.py --tilts " + " ".join(f"{t:g}" for t in args.tilts)
-        + " --speeds " + " ".join(f"{s:g}" for s in args.speeds) + (f" --out {args.out}" if args.out else ""),
-        "",
+        *heading("What makes a catch robust: axial impacts on a static bat", "static_bat.py", arguments, args.out),
         f"A ball shot along the axis of a static bat, tilted from the vertical; the cells (of {len(cells)}: "
         "cone × restitution × friction) in which it is caught, and the cells it is lost in.",
         "",
@@ -88,10 +83,7 @@ def main() -> None:
     fig.tight_layout()
     save_figure(fig, IMG)
     lines += ["", f"![success against tilt and impact speed](img/{IMG.name})"]
-    text = "\n".join(lines)
-    print(text)
-    if args.out:
-        write_section(args.out, "static-bat", text)
+    publish(lines, args.out, "static-bat")
 
 
 if __name__ == "__main__":

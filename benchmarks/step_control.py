@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 import torch
-from _sections import write_section
+from _sections import publish
 
 import bandprec
 
@@ -171,10 +171,7 @@ def main() -> None:
         "|---|---|---|---|---|---|",
         *(f"| {n} | {t} | {a:g} | {f:.6g} | {i} | {s:.2f} |" for n, t, a, f, s, i in solves),
     ]
-    text = "\n".join(body)
-    print(text)
-    if args.out:
-        write_section(args.out, "step-control", text)
+    publish(body, args.out, "step-control")
 
 
 if __name__ == "__main__":

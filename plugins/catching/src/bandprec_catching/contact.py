@@ -13,6 +13,7 @@ writes the MJCF of the bat (a ring of capsules) and the ball.
 from __future__ import annotations
 
 import functools
+import importlib
 import math
 from dataclasses import dataclass
 from types import ModuleType
@@ -22,18 +23,20 @@ import numpy as np
 
 from .scene import SceneConfig
 
-__all__ = ["CONES", "ContactConfig", "contact_model", "measure_restitution", "require_mujoco"]
+__all__ = ["CONES", "ContactConfig", "contact_model", "measure_restitution", "require_extra", "require_mujoco"]
+
+
+def require_extra(module: str, extra: str, purpose: str) -> ModuleType:
+    """``import module``, or an ``ImportError`` saying that ``purpose`` needs the plugin's ``extra``."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:  # pragma: no cover - the extras are part of the dev set-up
+        raise ImportError(f"{purpose}: pip install 'bandprec-catching[{extra}]'") from None
 
 
 def require_mujoco() -> ModuleType:
     """The ``mujoco`` module; an ``ImportError`` that says how to install it if it is missing."""
-    try:
-        import mujoco
-    except ImportError:  # pragma: no cover - the [sim] extra is part of the dev set-up
-        raise ImportError(
-            "the contact simulation needs MuJoCo: pip install 'bandprec-catching[sim]'"
-        ) from None
-    return mujoco
+    return require_extra("mujoco", "sim", "the contact simulation needs MuJoCo")
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ at every step, as in :func:`bandprec_catching.driver.drive`, whose bookkeeping (
 from __future__ import annotations
 
 import functools
+import importlib
 import math
 from dataclasses import dataclass
 from types import ModuleType
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .contact import ContactConfig
+from .contact import ContactConfig, require_extra
 from .driver import BatKinematics, Outcome, StepLog, bat_velocities
 from .scene import SceneConfig
 
@@ -53,13 +54,8 @@ _BAT_MASS = 10.0  #: kg; with an isotropic inertia of 0.1 kg m² like MuJoCo's b
 
 def require_drake() -> ModuleType:
     """The ``pydrake`` module; an ``ImportError`` that says how to install it if it is missing."""
-    try:
-        import pydrake.multibody.plant
-    except ImportError:  # pragma: no cover - the [drake] extra is part of the dev set-up
-        raise ImportError(
-            "the hydroelastic simulation needs Drake: pip install 'bandprec-catching[drake]'"
-        ) from None
-    return pydrake
+    require_extra("pydrake.multibody.plant", "drake", "the hydroelastic simulation needs Drake")
+    return importlib.import_module("pydrake")
 
 
 def hydroelastic_modulus(contact: ContactConfig) -> float:
