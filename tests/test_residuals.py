@@ -371,7 +371,8 @@ def test_terminal_braking_is_the_last_velocities_and_its_gradient_is_exact(seed,
     r = term.residual(ResidualContext(robot(), DT, q, q_start))
     v = (extended(q[0], q_start[0])[2:] - extended(q[0], q_start[0])[1:-1]) / DT  # v_0..v_T (knots 0..T+1)
     first = max(0, T - knots)
-    np.testing.assert_allclose(r[0, first:T], v[first:T] / VEL_MAX, rtol=1e-12)
+    # a velocity near zero is a difference of knots of order 1: its roundoff is absolute, not relative
+    np.testing.assert_allclose(r[0, first:T], v[first:T] / VEL_MAX, rtol=1e-12, atol=1e-12)
     assert not r[0, :first].any() and not r[0, T:].any()
     layer = bandprec.DynamicsLayer(robot(), dt=DT, residuals=[term], precondition=False, trust_region=None)
     qt = torch.tensor(q, requires_grad=True)
