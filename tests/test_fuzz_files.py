@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -96,6 +98,19 @@ def toy_run(tmp_path_factory) -> Path:
 # -- checkpoint and model files --------------------------------------------------------------------------------------
 
 
+def _loaded_or_refused(load: Callable[[Path], Any], path: Path) -> Any:
+    """``load(path)`` of a damaged file, or None where it was refused with a CheckpointError naming the file;
+    any other exception fails the test."""
+    try:
+        return load(path)
+    except CheckpointError as exc:
+        assert str(path) in str(exc), exc
+        event(f"refused: {type(exc).__name__}")
+        return None
+    except Exception as exc:
+        raise AssertionError(f"{type(exc).__name__} instead of a CheckpointError: {exc}") from exc
+
+
 @pytest.mark.parametrize("name", ["model.pt", "checkpoint.pt"])
 def test_a_damaged_checkpoint_or_model_file_is_refused_or_loads_the_same(toy_run, tmp_path, name):
     original = (toy_run / name).read_bytes()
@@ -106,14 +121,9 @@ def test_a_damaged_checkpoint_or_model_file_is_refused_or_loads_the_same(toy_run
     @given(how=damage(len(original)))
     def check(how: tuple) -> None:
         path.write_bytes(damaged(original, how))
-        try:
-            loaded = load_checkpoint(path)
-        except CheckpointError as exc:
-            assert str(path) in str(exc), exc
-            event(f"refused: {type(exc).__name__}")
+        loaded = _loaded_or_refused(load_checkpoint, path)
+        if loaded is None:
             return
-        except Exception as exc:
-            raise AssertionError(f"{type(exc).__name__} instead of a CheckpointError: {exc}") from exc
         assert same(loaded, expected), "a damaged file loaded with other content"
         event("loaded the same")
 
@@ -197,14 +207,9 @@ def test_a_damaged_catching_model_is_refused_or_loads_the_same(catching_files, t
     @given(how=damage(len(original)))
     def check(how: tuple) -> None:
         path.write_bytes(damaged(original, how))
-        try:
-            catcher = Catcher.load(path)
-        except CheckpointError as exc:
-            assert str(path) in str(exc), exc
-            event(f"refused: {type(exc).__name__}")
+        catcher = _loaded_or_refused(Catcher.load, path)
+        if catcher is None:
             return
-        except Exception as exc:
-            raise AssertionError(f"{type(exc).__name__} instead of a CheckpointError: {exc}") from exc
         assert same(catcher.task.options, options), "a damaged model file loaded other task options"
         assert same(catcher.model.state_dict(), weights), "a damaged model file loaded other weights"
 

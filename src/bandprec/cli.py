@@ -174,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "sweep", help="train a grid of configs as parallel runs",
         description="Train every combination of a grid of configs, N runs at a time (one process each), and write "
-        "one comparison table, OUT/sweep.csv and OUT/sweep.md (docs/training.md, 'Sweeps').",
+        "one comparison table, sweep.csv and sweep.md in --out (docs/training.md, 'Sweeps').",
     )
     p.add_argument("task", help="task name (see: bandprec tasks)")
     p.add_argument("--config", required=True, help='grid file (JSON or TOML): {"base": {...}, "grid": {"lr": [...], ...}}')
