@@ -49,7 +49,8 @@ def _extension() -> Extension:
     lib = pinocchio / "lib"
     return Extension(
         "bandprec._kernels",
-        sources=["src/bandprec/_kernels.cpp"],
+        sources=sorted(str(p) for p in Path("src/bandprec/csrc").glob("*.cpp")),
+        depends=sorted(str(p) for p in Path("src/bandprec/csrc").glob("*.hpp")),
         include_dirs=[pybind11.get_include(), str(pinocchio / "include"), str(eigen / "include" / "eigen3")],
         library_dirs=[str(lib)],
         libraries=["pinocchio_default"],

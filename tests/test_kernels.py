@@ -53,9 +53,13 @@ def test_compiled_matches_python(name, n, threads, seed, scale):
     with pytest.MonkeyPatch.context() as mp:
         tau = both_paths(mp, robot, lambda: dynamics.torque(robot, q, v, a, threads=threads))
         der = both_paths(mp, robot, lambda: dynamics.torque_derivatives(robot, q, v, a, threads=threads))
+        coef = rng.standard_normal((3, 3)) * [[1.0], [1e2], [1e4]]  # the scales of 1, 1/Δt, 1/Δt²
+        jac = both_paths(mp, robot, lambda: dynamics.torque_jacobian(robot, q, v, a, coef, threads=threads))
     assert tau[0].shape == (n, robot.dof) and der[0].shape == (n, 3, robot.dof, robot.dof)
+    assert jac[0].shape == (n, robot.dof, 3, robot.dof)
     assert_close(*tau)
     assert_close(*der)
+    assert_close(*jac)
 
 
 @pytest.mark.parametrize("name", sorted(ROBOTS))

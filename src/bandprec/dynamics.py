@@ -16,7 +16,7 @@ import pinocchio as pin
 from . import kernels
 from .robot import Robot
 
-__all__ = ["default_threads", "torque", "torque_derivatives"]
+__all__ = ["default_threads", "torque", "torque_derivatives", "torque_jacobian"]
 
 
 def default_threads() -> int:
@@ -79,3 +79,24 @@ def torque_derivatives(
     for i, (qi, vi, ai) in enumerate(zip(q, v, a)):
         out[i] = derivatives(model, data, qi, vi, ai)
     return out
+
+
+def torque_jacobian(
+    robot: Robot, q: np.ndarray, v: np.ndarray, a: np.ndarray, coef: np.ndarray, *, threads: int | None = None
+) -> np.ndarray:
+    """Σ_k coef[k, s] ∂τ/∂x_k (x = q, v, a) for ``[N, D]`` states and stencil coefficients ``coef`` ``[3, S]``:
+    ``[N, D, S, D]``, out[i, :, s, :] the derivative of τ_i w.r.t. the knot of slot s (eqs. 5–7).
+
+    Compiled: fused into the derivative loop (no ``[N, 3, D, D]`` array). Python reference: from
+    :func:`torque_derivatives` by one batched product.
+    """
+    n = _threads(threads)
+    coef = np.ascontiguousarray(coef, dtype=np.float64)
+    d, slots = robot.dof, coef.shape[1]
+    k = kernels.kernel(robot)
+    if k is not None:
+        out = np.empty((q.shape[0], d, slots, d))
+        k.torque_jacobian(*_states(q, v, a), coef, out, n)
+        return out
+    der = torque_derivatives(robot, q, v, a, threads=n)  # [N, 3, D, D]: dq, dv, da
+    return np.matmul(coef.T, der.reshape(-1, 3, d * d)).reshape(-1, slots, d, d).transpose(0, 2, 1, 3)

@@ -1,6 +1,6 @@
 """The compiled kernels: batched τ and ∂τ/∂(q, q̇, q̈) on their own threads, the GIL released.
 
-``bandprec._kernels`` (``src/bandprec/_kernels.cpp``, built by ``pip install``) runs Pinocchio's
+``bandprec._kernels`` (``src/bandprec/csrc/``, built by ``pip install``) runs Pinocchio's
 own ``rnea`` and ``computeRNEADerivatives`` from the pin wheel's ``libpinocchio_default`` over a
 batch of states, ``threads`` threads over the batch, and writes into the caller's arrays.
 :mod:`bandprec.dynamics` uses it when it is importable; ``BANDPREC_KERNELS=python`` forces the
@@ -38,7 +38,7 @@ else:
         )
         _kernels = None
 
-#: Pinocchio joint short names → the kernel's joint type codes (enum JointType in _kernels.cpp).
+#: Pinocchio joint short names → the kernel's joint type codes (enum JointType in csrc/common.hpp).
 JOINT_TYPES: dict[str, int] = {
     "JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2, "JointModelRevoluteUnaligned": 3,
     "JointModelPX": 4, "JointModelPY": 5, "JointModelPZ": 6, "JointModelPrismaticUnaligned": 7,

@@ -137,12 +137,11 @@ class ResidualContext:
         """∂τ_t/∂q_{t+o} for o = -1, 0, 1: ``[B, T+1, D, 3, D]``."""
         if "dtau" not in self._cache:
             b, k, d = self.batch, self.knots, self.robot.dof
-            der = dynamics.torque_derivatives(self.robot, *self._states(), threads=self.threads)  # [N, 3, D, D]: dq, dv, da
             # ∂τ_t/∂q_{t+o} = [o = 0]·∂τ/∂q + c_v[o]/Δt·∂τ/∂v + c_a[o]/Δt²·∂τ/∂a (eqs. 5, 6)
             coef = np.stack(
                 [[0.0, 1.0, 0.0], stencil.VELOCITY_COEFFICIENTS / self.dt, stencil.ACCELERATION_COEFFICIENTS / self.dt**2]
             )
-            jac = np.matmul(coef.T, der.reshape(b * k, 3, d * d)).reshape(b, k, 3, d, d).transpose(0, 1, 3, 2, 4)
+            jac = dynamics.torque_jacobian(self.robot, *self._states(), coef, threads=self.threads).reshape(b, k, d, 3, d)
             self._cache["dtau"] = jac
         return self._cache["dtau"]
 

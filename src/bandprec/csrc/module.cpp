@@ -1,0 +1,14 @@
+// bandprec._kernels: the compiled kernels behind bandprec.kernels (dynamics.cpp, band.cpp).
+//
+// Built against the pin wheel's own libpinocchio_default (setup.py); Pinocchio's explicit
+// template instantiations are used, so the arithmetic is the library's own.
+
+#include "common.hpp"
+
+PYBIND11_MODULE(_kernels, m) {
+  m.doc() = "Batched Pinocchio dynamics and band Gauss-Newton kernels on threads, GIL released (bandprec.kernels).";
+  m.attr("PINOCCHIO_VERSION") = PINOCCHIO_VERSION;
+  m.attr("EIGEN_VERSION") = std::to_string(EIGEN_WORLD_VERSION) + "." + std::to_string(EIGEN_MAJOR_VERSION) + "." +
+                            std::to_string(EIGEN_MINOR_VERSION);
+  bandprec::bind_dynamics(m);
+}
