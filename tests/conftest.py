@@ -12,9 +12,26 @@ profile leaves them as they are.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 
+import pytest
 from hypothesis import settings
 
 settings.register_profile("ci", max_examples=4, stateful_step_count=4, deadline=None, print_blob=True)
 settings.register_profile("fuzz", max_examples=40, stateful_step_count=6, deadline=None, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(scope="module", params=["compiled", "python"])
+def kernel_path(request: pytest.FixtureRequest) -> Iterator[str]:
+    """Every test of a module that uses it (``pytestmark = pytest.mark.usefixtures("kernel_path")``) runs on
+    both paths of bandprec.kernels: the compiled kernels and the Python reference (``BANDPREC_KERNELS``)."""
+    before = os.environ.get("BANDPREC_KERNELS")
+    os.environ["BANDPREC_KERNELS"] = request.param
+    try:
+        yield request.param
+    finally:
+        if before is None:
+            os.environ.pop("BANDPREC_KERNELS", None)
+        else:
+            os.environ["BANDPREC_KERNELS"] = before

@@ -16,6 +16,9 @@ from hypothesis import strategies as st
 
 from bandprec import band
 
+# every test on the compiled kernels and on the Python reference path (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("kernel_path")
+
 SETTINGS = settings(max_examples=30, deadline=None)
 
 seeds = st.integers(0, 2**32 - 1)

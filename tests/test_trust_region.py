@@ -18,6 +18,9 @@ import bandprec
 from bandprec import band
 from bandprec.trust_region import trust_region_steps
 
+# every test on the compiled kernels and on the Python reference path (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("kernel_path")
+
 SETTINGS = settings(max_examples=40, deadline=None)
 seeds = st.integers(0, 2**32 - 1)
 

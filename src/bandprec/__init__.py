@@ -15,7 +15,7 @@ import sys as _sys
 if "torch" not in _sys.modules and "pinocchio" not in _sys.modules:
     _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from . import band, dynamics, errors, kernels, metrics, robots, schedule, stencil, tasks, workers
+from . import band, dynamics, errors, kernels, memory, metrics, robots, schedule, stencil, tasks, workers
 from .band import NotPositiveDefiniteError
 from .errors import BandprecError, CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError
 from .kinematics import Kinematics
@@ -36,6 +36,8 @@ from .solver import Solution, solve
 from .task_terms import FrameAxis, FramePosition, FrameVelocity
 from .tasks import Task, Trajectory, available_tasks, load_task, register_task
 from .trust_region import TrustRegion
+
+memory.keep_freed_memory()
 
 __version__ = "0.1.0"
 
@@ -73,6 +75,7 @@ __all__ = [
     "errors",
     "kernels",
     "load_task",
+    "memory",
     "metrics",
     "register_task",
     "robots",

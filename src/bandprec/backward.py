@@ -250,9 +250,9 @@ class Backward:
             if grad_start is not None:
                 grad_start += np.einsum("btmsd,btm->bsd", start_jac, coeff)
         zero = np.zeros(ctx.q.shape)
-        dyn = band.gradient(g_stencils, n) if g_stencils else zero
-        dyn_all = band.gradient(all_stencils, n) if all_stencils else zero
-        ab = band.gauss_newton(h_stencils, n) if h_stencils else np.zeros((ctx.batch, n * d, 1))
+        dyn = band.gradient(g_stencils, n, threads=self.threads) if g_stencils else zero
+        dyn_all = band.gradient(all_stencils, n, threads=self.threads) if all_stencils else zero
+        ab = band.gauss_newton(h_stencils, n, threads=self.threads) if h_stencils else np.zeros((ctx.batch, n * d, 1))
         return dyn, dyn_all, ab, grad_start
 
     def run(self, job: Job, ctx: ResidualContext | None = None, residuals: list[np.ndarray] | None = None) -> Result:
@@ -269,7 +269,7 @@ class Backward:
         flat = grad.reshape(bsz, n * d)
         if self.trust_region is None:
             try:
-                return Result(band.solve(ab, flat, damping=self.damping).reshape(grad.shape), grad_start)
+                return Result(band.solve(ab, flat, damping=self.damping, threads=self.threads).reshape(grad.shape), grad_start)
             except band.NotPositiveDefiniteError as exc:
                 raise band.NotPositiveDefiniteError(
                     exc.sample, exc.minor, exc.size, self.why_singular(ctx, job.weights, exc.sample)
@@ -329,7 +329,9 @@ class Backward:
         weights = job.weights
         low_rank = job.low_rank if job.low_rank is not None else [None] * len(flat)
         taken = job.taken if job.taken is not None else np.zeros(len(flat), dtype=bool)
-        steps = trust_region_steps(ab, flat, radius, min_damping=self.damping, low_rank=low_rank, tolerance=tr.tolerance)
+        steps = trust_region_steps(
+            ab, flat, radius, min_damping=self.damping, low_rank=low_rank, tolerance=tr.tolerance, threads=self.threads
+        )
         loss_now = weighted_loss(residuals, weights)
         todo = np.arange(len(flat))
         radius = np.array(radius, dtype=np.float64)
@@ -342,7 +344,8 @@ class Backward:
             ahead = sub.shifted(step)
             ahead_residuals = self.residuals(ahead)
             actual = weighted_loss(ahead_residuals, weights[todo]) - loss_now[todo]
-            model = -np.einsum("bn,bn->b", dyn[todo], s) + 0.5 * np.einsum("bn,bn->b", s, band.matvec(ab[todo], s))
+            s_h_s = np.einsum("bn,bn->b", s, band.matvec(ab[todo], s, threads=self.threads))
+            model = -np.einsum("bn,bn->b", dyn[todo], s) + 0.5 * s_h_s
             decrease = np.einsum("bn,bn->b", flat[todo], s) - 0.5 * steps.curvature[todo]
             unmodelled = actual - model
             # the model failed: by half the step's decrease, and by a percent of the dynamic loss (the rounding
@@ -380,7 +383,7 @@ class Backward:
             radius[shrink] = 0.25 * np.linalg.norm(steps.steps[shrink], axis=1)
             redo = trust_region_steps(
                 ab[todo], flat[todo], radius[todo], min_damping=self.damping, low_rank=[low_rank[i] for i in todo],
-                tolerance=tr.tolerance,
+                tolerance=tr.tolerance, threads=self.threads,
             )
             for field in dataclasses.fields(Steps):
                 getattr(steps, field.name)[todo] = getattr(redo, field.name)

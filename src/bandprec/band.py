@@ -17,6 +17,8 @@ import numpy as np
 import scipy.linalg.lapack as lapack
 import torch
 
+from . import kernels
+
 __all__ = [
     "NotPositiveDefiniteError",
     "Stencil",
@@ -88,14 +90,22 @@ def _one_torch_thread() -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def gauss_newton(stencils: Sequence[Stencil], n: int) -> np.ndarray:
+def gauss_newton(stencils: Sequence[Stencil], n: int, *, threads: int | None = None) -> np.ndarray:
     """H_b = Σ Σ_t J_tᵀ diag(w_b,t) J_t over the stencils, in band storage ``[B, n·d, S·d]`` (eq. 14).
 
-    S is the widest stencil; each stencil is (blocks, weights, first). torch computes the products on one
-    thread (:func:`_one_torch_thread`).
+    S is the widest stencil; each stencil is (blocks, weights, first); blocks and weights may be broadcast
+    views. Compiled (:func:`bandprec.kernels.compiled_band`): ``threads`` threads over the batch, rows
+    of zero weight skipped. Python reference: torch's batched products on one thread (:func:`_one_torch_thread`).
     """
-    with _one_torch_thread():
-        return _gauss_newton(stencils, n)
+    compiled = kernels.compiled_band()
+    if compiled is None:
+        with _one_torch_thread():
+            return _gauss_newton(stencils, n)
+    bsz, d = _check(stencils, "weights")
+    ab = np.zeros((bsz, n * d, max(blocks.shape[3] for blocks, _, _ in stencils) * d))
+    for blocks, weights, first in stencils:
+        compiled.gauss_newton(blocks, weights, int(first), ab, kernels.threads(threads))
+    return ab
 
 
 def _gauss_newton(stencils: Sequence[Stencil], n: int) -> np.ndarray:
@@ -106,7 +116,10 @@ def _gauss_newton(stencils: Sequence[Stencil], n: int) -> np.ndarray:
     cols = torch.zeros((bsz, n, s_max + 1, d, d), dtype=torch.float64)
     for blocks, weights, first in stencils:
         _, rows, m, s_len, _ = blocks.shape
-        flat = torch.from_numpy(np.ascontiguousarray(blocks).reshape(bsz * rows, m, s_len * d))
+        contiguous = np.ascontiguousarray(blocks)
+        if not contiguous.flags.writeable:  # a read-only view (torch wants writeable memory)
+            contiguous = contiguous.copy()
+        flat = torch.from_numpy(contiguous.reshape(bsz * rows, m, s_len * d))
         w = torch.from_numpy(np.array(weights, dtype=np.float64).reshape(bsz * rows, m, 1))
         # F_tᵀ diag(w) F_t for every (b, t) in one batched matrix product.
         prod = torch.matmul(flat.transpose(1, 2), flat * w).view(bsz, rows, s_len, d, s_len, d)
@@ -124,10 +137,15 @@ def _gauss_newton(stencils: Sequence[Stencil], n: int) -> np.ndarray:
     return ab
 
 
-def gradient(stencils: Sequence[Stencil], n: int) -> np.ndarray:
+def gradient(stencils: Sequence[Stencil], n: int, *, threads: int | None = None) -> np.ndarray:
     """g_b = Σ Σ_t J_tᵀ c_b,t over the stencils (c = w·r gives the gradient of ½ Σ w ‖r‖²): ``[B, n, d]``."""
     bsz, d = _check(stencils, "coefficients")
     grad = np.zeros((bsz, n, d))
+    compiled = kernels.compiled_band()
+    if compiled is not None:
+        for blocks, coeff, first in stencils:
+            compiled.gradient(blocks, coeff, int(first), grad, kernels.threads(threads))
+        return grad
     for blocks, coeff, first in stencils:
         rows, s_len = blocks.shape[1], blocks.shape[3]
         per_slot = np.einsum("btmsd,btm->btsd", blocks, coeff)
@@ -138,7 +156,7 @@ def gradient(stencils: Sequence[Stencil], n: int) -> np.ndarray:
     return grad
 
 
-def solve(ab: np.ndarray, rhs: np.ndarray, *, damping: float = 0.0) -> np.ndarray:
+def solve(ab: np.ndarray, rhs: np.ndarray, *, damping: float = 0.0, threads: int | None = None) -> np.ndarray:
     """x_b = (H_b + damping·I)⁻¹ rhs_b by LAPACK band Cholesky (``dpbsv``), for every b.
 
     ``ab`` ``[B, N, u+1]`` (see the module docstring), ``rhs`` ``[B, N]``. A matrix that
@@ -153,6 +171,16 @@ def solve(ab: np.ndarray, rhs: np.ndarray, *, damping: float = 0.0) -> np.ndarra
             raise ValueError(f"the {name} of batch element {int(np.argmax(bad))} is not finite")
     size = ab.shape[1]
     out = np.empty(rhs.shape)
+    compiled = kernels.compiled_band()
+    if compiled is not None:  # the same dpbsv (SciPy's LAPACK), threads over the batch
+        info = np.zeros(ab.shape[0], dtype=np.int32)
+        compiled.solve(ab, rhs, float(damping), out, info, kernels.threads(threads))
+        if np.any(info < 0):  # pragma: no cover - an argument error is a bug here
+            raise RuntimeError(f"dpbsv: illegal value in argument {-int(info.min())}")
+        if np.any(info > 0):
+            b = int(np.argmax(info > 0))
+            raise NotPositiveDefiniteError(b, int(info[b]), size)
+        return out
     for b in range(ab.shape[0]):
         band = lower_band(ab[b])
         if damping:
@@ -166,8 +194,13 @@ def solve(ab: np.ndarray, rhs: np.ndarray, *, damping: float = 0.0) -> np.ndarra
     return out
 
 
-def matvec(ab: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """H_b x_b for every b: ``ab`` ``[B, N, u+1]`` in band storage, ``x`` ``[B, N]``."""
+def matvec(ab: np.ndarray, x: np.ndarray, *, threads: int | None = None) -> np.ndarray:
+    """H_b x_b for every b: ``ab`` ``[B, N, u+1]`` in band storage, ``x`` ``[B, N]`` (compiled: the same sums)."""
+    compiled = kernels.compiled_band()
+    if compiled is not None:
+        y = np.empty(x.shape)
+        compiled.matvec(np.ascontiguousarray(ab), np.ascontiguousarray(x), y, kernels.threads(threads))
+        return y
     size = ab.shape[1]
     y = ab[:, :, 0] * x
     for r in range(1, min(ab.shape[2], size)):

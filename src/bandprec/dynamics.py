@@ -8,38 +8,14 @@ call per state from Python), which ``BANDPREC_KERNELS=python`` forces.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pinocchio as pin
 
 from . import kernels
+from .kernels import default_threads
 from .robot import Robot
 
 __all__ = ["default_threads", "torque", "torque_derivatives", "torque_jacobian"]
-
-
-def default_threads() -> int:
-    """Threads of the dynamics (the compiled kernels' own, or ``rneaInParallel``'s): ``BANDPREC_THREADS`` if set,
-    else the number of usable cores (data-parallel ranks set ``BANDPREC_THREADS`` to their share)."""
-    env = os.environ.get("BANDPREC_THREADS")
-    if env:
-        try:
-            n = int(env)
-        except ValueError:
-            raise ValueError(f"BANDPREC_THREADS must be a positive integer, got {env!r}") from None
-        if n < 1:
-            raise ValueError(f"BANDPREC_THREADS must be a positive integer, got {env!r}")
-        return n
-    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
-
-
-def _threads(threads: int | None) -> int:
-    if threads is None:
-        return default_threads()
-    if isinstance(threads, bool) or int(threads) != threads or threads < 1:
-        raise ValueError(f"threads must be a positive integer, got {threads!r}")
-    return int(threads)
 
 
 def _states(q: np.ndarray, v: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -48,7 +24,7 @@ def _states(q: np.ndarray, v: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, ..
 
 def torque(robot: Robot, q: np.ndarray, v: np.ndarray, a: np.ndarray, *, threads: int | None = None) -> np.ndarray:
     """τ = RNEA(q, v, a) + armature ⊙ a for ``[N, D]`` arrays: ``[N, D]`` (``threads``: default :func:`default_threads`)."""
-    n = _threads(threads)
+    n = kernels.threads(threads)
     q, v, a = _states(q, v, a)
     out = np.empty(q.shape, order="C")
     k = kernels.kernel(robot)
@@ -68,7 +44,7 @@ def torque_derivatives(
     Compiled: ``threads`` threads over the batch, the GIL released. Python reference: one
     ``computeRNEADerivatives`` call per state (Pinocchio has no batched version), ``threads`` unused.
     """
-    n = _threads(threads)
+    n = kernels.threads(threads)
     model = robot.model
     out = np.empty((q.shape[0], 3, model.nv, model.nv))
     k = kernels.kernel(robot)
@@ -90,7 +66,7 @@ def torque_jacobian(
     Compiled: fused into the derivative loop (no ``[N, 3, D, D]`` array). Python reference: from
     :func:`torque_derivatives` by one batched product.
     """
-    n = _threads(threads)
+    n = kernels.threads(threads)
     coef = np.ascontiguousarray(coef, dtype=np.float64)
     d, slots = robot.dof, coef.shape[1]
     k = kernels.kernel(robot)

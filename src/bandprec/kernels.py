@@ -16,13 +16,17 @@ few random states when it is made (:func:`kernel`).
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import numpy as np
 import pinocchio as pin  # loads libpinocchio_default, which the extension links (before it is imported)
 
 from .robot import Robot
 
-__all__ = ["JOINT_TYPES", "KernelError", "available", "kernel", "mode", "use_compiled", "why_unavailable"]
+__all__ = [
+    "JOINT_TYPES", "KernelError", "available", "compiled_band", "default_threads", "kernel", "mode", "threads",
+    "use_compiled", "why_unavailable",
+]
 
 try:
     from . import _kernels
@@ -57,6 +61,30 @@ def mode() -> str:
     if value not in ("auto", "python", "compiled"):
         raise ValueError(f"BANDPREC_KERNELS must be 'auto', 'python' or 'compiled', got {value!r}")
     return value
+
+
+def default_threads() -> int:
+    """Threads of the kernels (and of ``rneaInParallel`` on the Python path): ``BANDPREC_THREADS`` if set,
+    else the number of usable cores (data-parallel ranks set ``BANDPREC_THREADS`` to their share)."""
+    env = os.environ.get("BANDPREC_THREADS")
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ValueError(f"BANDPREC_THREADS must be a positive integer, got {env!r}") from None
+        if n < 1:
+            raise ValueError(f"BANDPREC_THREADS must be a positive integer, got {env!r}")
+        return n
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+def threads(value: int | None) -> int:
+    """``value`` checked to be a positive integer, or :func:`default_threads` for None."""
+    if value is None:
+        return default_threads()
+    if isinstance(value, bool) or int(value) != value or value < 1:
+        raise ValueError(f"threads must be a positive integer, got {value!r}")
+    return int(value)
 
 
 def available() -> bool:
@@ -143,6 +171,18 @@ def kernel(robot: Robot) -> object | None:
             raise KernelError(f"BANDPREC_KERNELS=compiled, but {cached}")
         return None
     return cached
+
+
+def compiled_band() -> Any | None:
+    """The compiled band kernels (assembly, solves, trust-region steps of :mod:`bandprec.band` and
+    :mod:`bandprec.trust_region`), or None on the Python path (``BANDPREC_KERNELS=python``, or not built;
+    with ``BANDPREC_KERNELS=compiled`` a missing extension raises :class:`KernelError`)."""
+    wanted = mode()
+    if wanted == "python":
+        return None
+    if _kernels is None and wanted == "compiled":
+        raise KernelError(f"BANDPREC_KERNELS=compiled, but {_IMPORT_ERROR}")
+    return _kernels
 
 
 def use_compiled(robot: Robot) -> bool:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg.lapack as lapack
 
+from . import kernels
 from .band import lower_band, matvec
 
 __all__ = ["Steps", "TrustRegion", "trust_region_steps"]
@@ -72,13 +73,15 @@ def trust_region_steps(
     low_rank: list[np.ndarray | None] | None = None,
     tolerance: float = 0.1,
     max_iterations: int = 30,
+    threads: int | None = None,
 ) -> Steps:
     """The steps s_b = (A_b + λ_b I)⁻¹ rhs_b with ‖s_b‖ ≤ radius_b (module docstring).
 
     ``ab`` ``[B, N, u+1]`` is H in band storage (:mod:`bandprec.band`), ``rhs`` ``[B, N]``,
     ``radius`` a positive number or ``[B]``, ``low_rank`` per sample ``None`` or U_b ``[N, r]``.
     λ_b = ``min_damping`` where that step lies inside the region; otherwise λ_b > ``min_damping``
-    with (1 − ``tolerance``)·radius_b ≤ ‖s_b‖ ≤ radius_b.
+    with (1 − ``tolerance``)·radius_b ≤ ‖s_b‖ ≤ radius_b. Compiled (:func:`bandprec.kernels.compiled_band`):
+    the same iteration in C++, ``threads`` threads over the batch; the Python reference is :func:`_step`.
     """
     if ab.ndim != 3 or rhs.shape != ab.shape[:2]:
         raise ValueError(f"ab must be [B, N, u+1] and rhs [B, N], got {ab.shape} and {rhs.shape}")
@@ -96,6 +99,13 @@ def trust_region_steps(
             raise ValueError(f"the {name} of batch element {int(np.argmax(bad))} is not finite")
     low_rank = low_rank if low_rank is not None else [None] * bsz
     steps, damping, curvature = np.empty(rhs.shape), np.empty(bsz), np.empty(bsz)
+    compiled = kernels.compiled_band()
+    if compiled is not None:
+        compiled.trust_region_steps(
+            ab, rhs, np.ascontiguousarray(radius), float(min_damping), float(tolerance), int(max_iterations),
+            list(low_rank), steps, damping, curvature, kernels.threads(threads),
+        )
+        return Steps(steps, damping, curvature, damping > min_damping)
     for b in range(bsz):
         system = _System(lower_band(ab[b]), low_rank[b])
         steps[b], damping[b] = _step(system, rhs[b], float(radius[b]), float(min_damping), tolerance, max_iterations)

@@ -8,6 +8,7 @@
 #include <pybind11/pybind11.h>
 
 #include <algorithm>
+#include <atomic>
 #include <exception>
 #include <string>
 #include <thread>
@@ -100,15 +101,22 @@ inline pin::Model build_model(const Array& parents, const Array& types, const Ar
   return model;
 }
 
-// share(w, begin, end) for contiguous shares of 0..n-1 on up to `threads` threads (the caller's one
-// of them), the GIL released. The first exception of any share is re-raised.
+// share(w, begin, end) over 0..n-1 on up to `threads` threads (the caller's one of them), the GIL released:
+// one contiguous share per thread, or with grain > 0 chunks of `grain` items taken in turn by whichever
+// thread is free (for items of uneven cost). The first exception of any share is re-raised.
 template <typename Share>
-void parallel_for(py::ssize_t n, int threads, Share share) {
+void parallel_for(py::ssize_t n, int threads, Share share, py::ssize_t grain = 0) {
   const py::ssize_t workers = std::max<py::ssize_t>(1, std::min<py::ssize_t>(thread_count(threads), n));
   std::vector<std::exception_ptr> errors(workers);
+  std::atomic<py::ssize_t> next{0};
   auto guarded = [&](py::ssize_t w) {
     try {
-      share(w, n * w / workers, n * (w + 1) / workers);
+      if (grain <= 0) {
+        share(w, n * w / workers, n * (w + 1) / workers);
+        return;
+      }
+      for (py::ssize_t begin = next.fetch_add(grain); begin < n; begin = next.fetch_add(grain))
+        share(w, begin, std::min(n, begin + grain));
     } catch (...) {
       errors[w] = std::current_exception();
     }
@@ -126,5 +134,6 @@ void parallel_for(py::ssize_t n, int threads, Share share) {
 }
 
 void bind_dynamics(py::module_& m);
+void bind_band(py::module_& m);
 
 }  // namespace bandprec

@@ -11,4 +11,5 @@ PYBIND11_MODULE(_kernels, m) {
   m.attr("EIGEN_VERSION") = std::to_string(EIGEN_WORLD_VERSION) + "." + std::to_string(EIGEN_MAJOR_VERSION) + "." +
                             std::to_string(EIGEN_MINOR_VERSION);
   bandprec::bind_dynamics(m);
+  bandprec::bind_band(m);
 }

@@ -1,0 +1,136 @@
+"""The compiled band kernels (assembly of H and g, H x, the band solve, the trust-region steps) against the
+Python reference path, on random stencils, broadcast views and badly conditioned bands."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bandprec import band, kernels
+from bandprec.trust_region import trust_region_steps
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="bandprec._kernels is not built")
+
+seeds = st.integers(0, 2**32 - 1)
+
+
+def on_both_paths(monkeypatch: pytest.MonkeyPatch, fn):
+    """``fn()`` with the compiled kernels and with the Python reference (BANDPREC_KERNELS)."""
+    out = []
+    for path in ("compiled", "python"):
+        monkeypatch.setenv("BANDPREC_KERNELS", path)
+        out.append(fn())
+    monkeypatch.delenv("BANDPREC_KERNELS")
+    return out
+
+
+def close(got: np.ndarray, want: np.ndarray, rel: float = 1e-12) -> None:
+    scale = max(1e-300, float(np.max(np.abs(want)))) if want.size else 1.0
+    np.testing.assert_allclose(got, want, rtol=0, atol=rel * scale)
+
+
+def random_stencils(rng: np.random.Generator, bsz: int, n: int, d: int) -> list[band.Stencil]:
+    """1–3 stencils of random widths, offsets and magnitudes; some blocks and weights broadcast views."""
+    out = []
+    for _ in range(rng.integers(1, 4)):
+        s_len, m = int(rng.integers(1, 4)), int(rng.integers(1, 5))
+        rows = n + 1
+        first = int(rng.integers(-s_len, 2))
+        lead = (bsz if rng.random() < 0.7 else 1, rows if rng.random() < 0.7 else 1)
+        blocks = np.broadcast_to(rng.standard_normal((*lead, m, s_len, d)) * 10.0 ** rng.uniform(-3, 5), (bsz, rows, m, s_len, d))
+        weights = rng.uniform(0, 2, (bsz, rows, m)) * (rng.random((bsz, rows, m)) < 0.8)  # some rows weigh nothing
+        if rng.random() < 0.3:
+            weights = np.broadcast_to(weights[:1, :1], weights.shape)
+        out.append((blocks, weights, first))
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=seeds, bsz=st.integers(1, 4), n=st.integers(1, 12), d=st.integers(1, 3), threads=st.integers(1, 3))
+def test_assembly_matches_python(seed, bsz, n, d, threads):
+    rng = np.random.default_rng(seed)
+    stencils = random_stencils(rng, bsz, n, d)
+    with pytest.MonkeyPatch.context() as mp:
+        h = on_both_paths(mp, lambda: band.gauss_newton(stencils, n, threads=threads))
+        g = on_both_paths(mp, lambda: band.gradient(stencils, n, threads=threads))
+    assert h[0].shape == h[1].shape and g[0].shape == (bsz, n, d)
+    for b in range(bsz):  # each sample to its own scale
+        close(h[0][b], h[1][b])
+        close(g[0][b], g[1][b])
+
+
+def spd_band(rng: np.random.Generator, bsz: int, size: int, u: int, decades: float) -> np.ndarray:
+    """Band storage of positive definite band matrices with eigenvalues over ``decades`` decades."""
+    dense = np.zeros((bsz, size, size))
+    for b in range(bsz):
+        j = rng.standard_normal((size + u, size)) * np.logspace(0, -decades / 2, size)
+        for r in range(size):  # keep the band: zero J's entries that would couple unknowns further than u apart
+            j[:, r][np.abs(np.arange(size + u) - r) > u // 2] = 0.0
+        dense[b] = j.T @ j + 1e-12 * np.eye(size)
+    return band.dense_to_band(dense, u)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=seeds, bsz=st.integers(1, 4), size=st.integers(1, 40), u=st.integers(0, 6), threads=st.integers(1, 3),
+       damping=st.sampled_from([0.0, 1e-3, 1.0]))
+def test_matvec_and_solve_match_python(seed, bsz, size, u, threads, damping):
+    rng = np.random.default_rng(seed)
+    ab = spd_band(rng, bsz, size, u, 6.0)
+    x = rng.standard_normal((bsz, size))
+    with pytest.MonkeyPatch.context() as mp:
+        hx = on_both_paths(mp, lambda: band.matvec(ab, x, threads=threads))
+        sol = on_both_paths(mp, lambda: band.solve(ab, x, damping=damping, threads=threads))
+    np.testing.assert_array_equal(hx[0], hx[1])  # the same sums in the same order
+    np.testing.assert_array_equal(sol[0], sol[1])  # the same dpbsv (SciPy's LAPACK)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=seeds, bsz=st.integers(1, 5), size=st.integers(2, 60), u=st.integers(1, 6), rank=st.integers(0, 3),
+       radius=st.floats(1e-3, 1e3), min_damping=st.sampled_from([0.0, 1e-6, 1e-2]), threads=st.integers(1, 3))
+def test_trust_region_steps_match_python(seed, bsz, size, u, rank, radius, min_damping, threads):
+    """The same Moré–Sorensen iterates: steps, dampings and curvatures agree to rounding (1e-9 relative)."""
+    rng = np.random.default_rng(seed)
+    ab = spd_band(rng, bsz, size, u, 8.0)
+    g = rng.standard_normal((bsz, size)) * 10.0 ** rng.uniform(-2, 2, (bsz, 1))
+    low_rank = [rng.standard_normal((size, rank)) if rank and rng.random() < 0.7 else None for _ in range(bsz)]
+    with pytest.MonkeyPatch.context() as mp:
+        got, want = on_both_paths(
+            mp, lambda: trust_region_steps(ab, g, radius, min_damping=min_damping, low_rank=low_rank, threads=threads)
+        )
+    np.testing.assert_array_equal(got.bounded, want.bounded)
+    for b in range(bsz):
+        close(got.steps[b], want.steps[b], 1e-9)
+        close(got.damping[b : b + 1], want.damping[b : b + 1], 1e-9)
+        close(got.curvature[b : b + 1], want.curvature[b : b + 1], 1e-9)
+        assert np.linalg.norm(got.steps[b]) <= radius * (1 + 1e-12)
+
+
+def test_kernel_arguments_are_checked():
+    """The kernels refuse arrays of the wrong shape or kind with a ValueError naming them (no crash)."""
+    k = kernels.compiled_band()
+    ab, x = np.ones((2, 5, 3)), np.ones((2, 5))
+    with pytest.raises(ValueError, match="x must have shape"):
+        k.matvec(ab, x[:, :4], np.empty((2, 5)), 1)
+    with pytest.raises(ValueError, match="out must be a writeable C-contiguous float64"):
+        k.matvec(ab, x, np.empty((5, 2)).T, 1)
+    with pytest.raises(ValueError, match="info must be a writeable int32"):
+        k.solve(ab, x, 0.0, np.empty((2, 5)), np.zeros(2), 1)
+    with pytest.raises(ValueError, match="band"):
+        k.gauss_newton(np.ones((2, 6, 1, 2, 3)), np.ones((2, 6, 1)), 0, np.zeros((2, 15, 3)), 1)
+    with pytest.raises(ValueError, match="low_rank"):
+        k.trust_region_steps(ab, x, np.ones(2), 0.0, 0.1, 30, [None], np.empty((2, 5)), np.empty(2), np.empty(2), 1)
+    with pytest.raises(ValueError, match="threads must be a positive integer"):
+        k.matvec(ab, x, np.empty((2, 5)), 0)
+
+
+def test_not_positive_definite_names_the_sample(monkeypatch):
+    ab = np.zeros((3, 4, 2))
+    ab[:, :, 0] = 1.0
+    ab[1, 2, 0] = -1.0
+    for path in ("compiled", "python"):
+        monkeypatch.setenv("BANDPREC_KERNELS", path)
+        with pytest.raises(band.NotPositiveDefiniteError, match="batch element 1") as err:
+            band.solve(ab, np.ones((3, 4)))
+        assert err.value.minor == 3
