@@ -8,6 +8,14 @@ so that they are batched over any leading shape and differentiable by autograd. 
 results agree with Pinocchio's ``framesForwardKinematics`` (``data.oMf``),
 ``computeFrameJacobian`` and ``getFrameVelocity`` in the ``LOCAL_WORLD_ALIGNED``
 convention.
+
+Two paths compute the same numbers (to 1e-12 relative on the robots tested): the compiled kernels
+of :mod:`bandprec.kinematics_kernels` (Pinocchio's own algorithms over the batch, on threads, the
+GIL released; the default for float64 CPU tensors where the extension is built), and the torch
+reference below, which ``BANDPREC_KERNELS=python`` forces. Other dtypes, other devices and
+``jacobian`` with a gradient required take the torch path; so does a model the kernels do not
+support, silently, unless ``BANDPREC_KERNELS=compiled`` (then a :class:`~bandprec.kernels.KernelError`).
+The compiled path is differentiable once (a double backward raises); the torch path any number of times.
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ import pinocchio as pin
 import torch
 from torch import Tensor
 
+from . import kernels, kinematics_kernels
 from .robot import Robot
 
 __all__ = ["Kinematics"]
@@ -75,10 +84,13 @@ class Kinematics:
     axis (``JointModelRX/RY/RZ``, ``JointModelRevoluteUnaligned``) and prismatic
     (``JointModelPX/PY/PZ``, ``JointModelPrismaticUnaligned``); any other joint type raises
     a ``ValueError``. All methods take q of shape ``[..., D]`` and a frame given by name or
-    index, and broadcast over the leading dimensions.
+    index, and broadcast over the leading dimensions. ``threads``: the compiled kernels' threads
+    (default :func:`bandprec.dynamics.default_threads`, read at each call).
     """
 
-    def __init__(self, robot_or_model: Robot | pin.Model, *, dtype: torch.dtype = torch.float64) -> None:
+    def __init__(
+        self, robot_or_model: Robot | pin.Model, *, dtype: torch.dtype = torch.float64, threads: int | None = None
+    ) -> None:
         if isinstance(robot_or_model, Robot):
             model = robot_or_model.model
         elif isinstance(robot_or_model, pin.Model):
@@ -90,6 +102,11 @@ class Kinematics:
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating-point torch dtype, got {dtype!r}")
         self.dtype: torch.dtype = dtype
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
+        self.threads: int | None = threads
+        self._model = model
+        self._kernel: object | str | None = None  # made on first use: the kernel, or why it cannot be
         self.model_name: str = str(model.name)
 
         joints: list[_Joint | None] = [None]  # index 0 is the universe
@@ -167,6 +184,25 @@ class Kinematics:
             )
         frames = [{"R": t(f.rotation), "p": t(f.translation)} for f in self._frames]
         return {"joints": joints, "frames": frames, "eye": t(np.eye(3))}
+
+    def _compiled(self, q: Tensor) -> object | None:
+        """The compiled kernel for ``q`` (float64 on the CPU), or None for the torch path (see the module docstring)."""
+        wanted = kernels.mode()
+        if wanted == "python" or self.dtype != torch.float64 or q.device.type != "cpu":
+            return None
+        if self._kernel is None:
+            frames = [(f.parent, f.rotation, f.translation) for f in self._frames]
+            self._kernel = kinematics_kernels.make_kernel(self._model, frames)
+        if isinstance(self._kernel, str):
+            if wanted == "compiled":
+                raise kernels.KernelError(f"BANDPREC_KERNELS=compiled, but {self._kernel}")
+            return None
+        return self._kernel
+
+    def _threads(self) -> int:
+        from .dynamics import default_threads  # noqa: PLC0415 (dynamics imports the layer's modules)
+
+        return self.threads if self.threads is not None else default_threads()
 
     def _constants(self, device: torch.device) -> dict[str, Any]:
         if device not in self._tensors:
@@ -266,6 +302,9 @@ class Kinematics:
         """
         fid = self.frame_id(frame)
         q = self._as_q(q)
+        kernel = self._compiled(q)
+        if kernel is not None:
+            return kinematics_kernels.placement(kernel, q, fid, self._threads())
         joints = self._joint_placements(q, self._frames[fid].chain)
         return self._frame_placement(q, fid, joints)
 
@@ -287,6 +326,12 @@ class Kinematics:
         """
         fid = self.frame_id(frame)
         q = self._as_q(q)
+        kernel = self._compiled(q)
+        if kernel is not None and not (torch.is_grad_enabled() and q.requires_grad):
+            return kinematics_kernels.jacobian(kernel, q, fid, self._threads())
+        return self._torch_jacobian(q, fid)
+
+    def _torch_jacobian(self, q: Tensor, fid: int) -> Tensor:
         chain = self._frames[fid].chain
         joints = self._joint_placements(q, chain)
         p_frame, _ = self._frame_placement(q, fid, joints)
@@ -316,8 +361,12 @@ class Kinematics:
         Equals Pinocchio's ``getFrameVelocity(..., LOCAL_WORLD_ALIGNED)``; the leading
         dimensions of q and q̇ broadcast.
         """
-        J = self.jacobian(q, frame)
-        qdot = self._as_q(qdot, "qdot")
+        fid = self.frame_id(frame)
+        q, qdot = self._as_q(q), self._as_q(qdot, "qdot")
+        kernel = self._compiled(q)
+        if kernel is not None and qdot.device == q.device:
+            return kinematics_kernels.velocity(kernel, q, qdot, fid, self._threads())
+        J = self._torch_jacobian(q, fid)
         twist = (J @ qdot.unsqueeze(-1)).squeeze(-1)
         return twist[..., :3], twist[..., 3:]
 

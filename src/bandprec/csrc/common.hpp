@@ -126,5 +126,6 @@ void parallel_for(py::ssize_t n, int threads, Share share) {
 }
 
 void bind_dynamics(py::module_& m);
+void bind_kinematics(py::module_& m);
 
 }  // namespace bandprec
