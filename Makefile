@@ -36,6 +36,7 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/layer_speed.py
+	$(BIN)/python benchmarks/task_speed.py
 
 # The step control on untuned per-instance problems (robots × lengths × task weights × learning rates); ≈ 30 min.
 bench-step-control: $(STAMP)

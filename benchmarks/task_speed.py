@@ -6,6 +6,8 @@
 (``bandprec.train._train_step``: the networks, the dynamics layer, the task loss with its kinematics,
 the backward and the optimizer step), as a ratio to the floor: the B·(T+1) = 16·226
 ``pinocchio.computeRNEADerivatives`` calls from Python on that step's states, measured in the same run.
+The task loss with its backward alone (on a fixed trajectory) is timed beside it: the part of the step
+that the task kinematics (:mod:`bandprec.kinematics_kernels`) speed up.
 (b) One ball planned with our refinement (``refine(..., "kinematic")`` and the whole ``Catcher.plan``)
 with the shipped model (or MODEL, a model file or run directory), median ms per ball.
 
@@ -100,7 +102,20 @@ def training_step(repeats: int, profile: bool) -> None:
 
         return on_path(path, run)
 
+    inputs = task.sample(config.batch_size, torch.Generator().manual_seed(1))
+    weights = schedule.weights(1)
+    q_out = traj.q.clone().requires_grad_()
+
+    def task_loss(path: str):
+        def run() -> None:  # the task's loss terms on a fixed q_out, forward and backward (no layer, no networks)
+            terms = task.loss_terms(inputs, traj, q_out)
+            q_out.grad = None
+            sum(weights[k] * v.mean() for k, v in terms.items()).backward()
+
+        return on_path(path, run)
+
     cases = {"floor": floor, **{f"training step, {path}": step(path) for path in paths}}
+    cases.update({f"task loss + backward, {path}": task_loss(path) for path in paths})
     med = interleaved(cases, repeats)
     print(f"(a) catching training step: B = {config.batch_size}, T = {traj.q.shape[1]}: {qs.shape[0]} states, "
           f"workers = {config.workers}, trust region and options at the task's defaults")
