@@ -135,5 +135,6 @@ void parallel_for(py::ssize_t n, int threads, Share share, py::ssize_t grain = 0
 
 void bind_dynamics(py::module_& m);
 void bind_band(py::module_& m);
+void bind_kinematics(py::module_& m);
 
 }  // namespace bandprec
