@@ -183,14 +183,42 @@ def test_bad_arguments_are_named():
     k = kin._compiled(torch.zeros(1, 6, dtype=torch.float64))
     q = np.zeros((2, 6))
     with pytest.raises(ValueError, match=r"q must have shape \[N, 6\]"):
-        k.placement(np.zeros((2, 5)), 0, np.empty((2, 3)), np.empty((2, 3, 3)), None, 1)
-    with pytest.raises(ValueError, match=r"R must have shape \[2, 3, 3\]"):
-        k.placement(q, 0, np.empty((2, 3)), np.empty((2, 3)), None, 1)
+        k.placement(np.zeros((2, 5)), [0], np.empty((2, 1, 3)), np.empty((2, 1, 3, 3)), None, 1)
+    with pytest.raises(ValueError, match=r"R must have shape \[2, 2, 3, 3\]"):
+        k.placement(q, [0, 1], np.empty((2, 2, 3)), np.empty((2, 1, 3, 3)), None, 1)
     with pytest.raises(ValueError, match="jacobian must be a writeable C-contiguous float64 array"):
-        k.placement(q, 0, np.empty((2, 3)), np.empty((2, 3, 3)), np.empty((2, 6, 6), dtype=np.float32), 1)
+        k.placement(q, [0], np.empty((2, 1, 3)), np.empty((2, 1, 3, 3)), np.empty((2, 1, 6, 6), dtype=np.float32), 1)
+    with pytest.raises(ValueError, match="frame index 999 is out of range"):
+        k.placement(q, [0, 999], np.empty((2, 2, 3)), np.empty((2, 2, 3, 3)), None, 1)
     with pytest.raises(ValueError, match="frame index 999 is out of range"):
         k.velocity(q, q, 999, np.empty((2, 6)), None, None, 1)
     with pytest.raises(ValueError, match=r"qdot must have shape \[2, 6\]"):
         k.velocity(q, np.zeros((3, 6)), 0, np.empty((2, 6)), None, None, 1)
     with pytest.raises(ValueError, match="threads must be a positive integer"):
         k.velocity(q, q, 0, np.empty((2, 6)), None, None, 0)
+
+
+@pytest.mark.parametrize("name", sorted(ROBOTS))
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 4))
+def test_several_frames_at_once(name, seed, n):
+    """``placements`` of several frames equals their ``placement`` one by one, with gradients, on both paths."""
+    kin = KINEMATICS[name]
+    frames = list(dict.fromkeys(FRAMES[name] + [kin.frame_names[1], kin.frame_names[-1]]))
+    rng = np.random.default_rng(seed)
+    q0 = rng.uniform(-2, 2, (n, 3, kin.dof))
+    upstream_p, upstream_r = rng.standard_normal((n, 3, len(frames), 3)), rng.standard_normal((n, 3, len(frames), 3, 3))
+    out = {}
+    for path in ("compiled", "python"):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("BANDPREC_KERNELS", path)
+            q = torch.tensor(q0, requires_grad=True)
+            p, R = kin.placements(q, frames)
+            one = [kin.placement(q, f) for f in frames]
+            assert_close(p, torch.stack([x[0] for x in one], -2))
+            assert_close(R, torch.stack([x[1] for x in one], -3))
+            loss = (p * torch.tensor(upstream_p)).sum() + (R * torch.tensor(upstream_r)).sum()
+            (grad,) = torch.autograd.grad(loss, q)
+            out[path] = (p.detach(), R.detach(), grad)
+    for got, want in zip(out["compiled"], out["python"]):
+        assert_close(got, want)

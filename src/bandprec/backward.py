@@ -231,10 +231,12 @@ class Backward:
         weights: np.ndarray,
         want_start: bool = False,
         extra: list[np.ndarray | None] | None = None,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        gradients: bool = True,
+    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray, np.ndarray | None]:
         """The gradient of the weighted dynamic loss ``[B, T, D]`` (from the terms that give one), the
         same over all terms (for the step check), the Gauss–Newton band H (eq. 14) and, with the
-        exact start gradient, the gradient for q_start ``[B, 2, D]``."""
+        exact start gradient, the gradient for q_start ``[B, 2, D]``. ``gradients=False``: H alone
+        (the gradients None)."""
         n, d = ctx.q.shape[1], ctx.robot.dof
         with_start = want_start and self.start_gradient == "exact"
         h_stencils, g_stencils, all_stencils = [], [], []
@@ -249,9 +251,11 @@ class Backward:
             all_stencils.append((free, coeff_all, first))
             if grad_start is not None:
                 grad_start += np.einsum("btmsd,btm->bsd", start_jac, coeff)
-        zero = np.zeros(ctx.q.shape)
-        dyn = band.gradient(g_stencils, n, threads=self.threads) if g_stencils else zero
-        dyn_all = band.gradient(all_stencils, n, threads=self.threads) if all_stencils else zero
+        dyn = dyn_all = None
+        if gradients:
+            zero = np.zeros(ctx.q.shape)
+            dyn = band.gradient(g_stencils, n, threads=self.threads) if g_stencils else zero
+            dyn_all = band.gradient(all_stencils, n, threads=self.threads) if all_stencils else zero
         ab = band.gauss_newton(h_stencils, n, threads=self.threads) if h_stencils else np.zeros((ctx.batch, n * d, 1))
         return dyn, dyn_all, ab, grad_start
 
@@ -377,7 +381,8 @@ class Backward:
             if added:  # H changes only where rows got curvature; a shrunk radius alone needs no new H
                 sub = ctx.subset(todo)
                 _, _, ab[todo], _ = self.assemble(
-                    sub, [r[todo] for r in residuals], weights[todo], False, [None if e is None else e[todo] for e in extra]
+                    sub, [r[todo] for r in residuals], weights[todo], False, [None if e is None else e[todo] for e in extra],
+                    gradients=False,
                 )
             shrink = todo[taken[todo]]
             radius[shrink] = 0.25 * np.linalg.norm(steps.steps[shrink], axis=1)

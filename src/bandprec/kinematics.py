@@ -20,6 +20,7 @@ The compiled path is differentiable once (a double backward raises); the torch p
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -200,9 +201,7 @@ class Kinematics:
         return self._kernel
 
     def _threads(self) -> int:
-        from .dynamics import default_threads  # noqa: PLC0415 (dynamics imports the layer's modules)
-
-        return self.threads if self.threads is not None else default_threads()
+        return self.threads if self.threads is not None else kernels.default_threads()
 
     def _constants(self, device: torch.device) -> dict[str, Any]:
         if device not in self._tensors:
@@ -300,13 +299,24 @@ class Kinematics:
         The position is the f(q) of the task loss and the rotation's third column its
         R_z(q) (eqs. 16 and 18).
         """
-        fid = self.frame_id(frame)
+        p, R = self.placements(q, [frame])
+        return p[..., 0, :], R[..., 0, :, :]
+
+    def placements(self, q: Tensor | np.ndarray, frames: Sequence[str | int]) -> tuple[Tensor, Tensor]:
+        """World positions ``[..., F, 3]`` and rotations ``[..., F, 3, 3]`` of several frames at once (one
+        forward kinematics per configuration for all of them; :meth:`placement` for one frame)."""
+        fids = [self.frame_id(f) for f in frames]
         q = self._as_q(q)
         kernel = self._compiled(q)
         if kernel is not None:
-            return kinematics_kernels.placement(kernel, q, fid, self._threads())
-        joints = self._joint_placements(q, self._frames[fid].chain)
-        return self._frame_placement(q, fid, joints)
+            return kinematics_kernels.placement(kernel, q, fids, self._threads())
+        chain = tuple(sorted({j for fid in fids for j in self._frames[fid].chain}))  # parents before children
+        joints = self._joint_placements(q, chain)
+        placed = [self._frame_placement(q, fid, joints) for fid in fids]
+        batch = q.shape[:-1]
+        if not placed:
+            return q.new_zeros(*batch, 0, 3), q.new_zeros(*batch, 0, 3, 3)
+        return torch.stack([p for p, _ in placed], dim=-2), torch.stack([R for _, R in placed], dim=-3)
 
     def position(self, q: Tensor | np.ndarray, frame: str | int) -> Tensor:
         """World position f(q) ``[..., 3]`` of ``frame`` (eq. 16)."""

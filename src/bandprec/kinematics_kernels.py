@@ -48,7 +48,7 @@ def _check(k: object, model: pin.Model, frames: list[tuple[int, np.ndarray, np.n
     p, R, J = np.empty((n, 3)), np.empty((n, 3, 3)), np.empty((n, 6, d))
     twist = np.empty((n, 6))
     for fid, (parent, rotation, translation) in enumerate(frames):
-        k.placement(q, fid, p, R, J, 1)
+        k.placement(q, [fid], p[:, None], R[:, None], J[:, None], 1)
         k.velocity(q, v, fid, twist, None, None, 1)
         for i in range(n):
             pin.forwardKinematics(model, data, q[i], v[i])
@@ -99,14 +99,16 @@ def _transpose_times(J: Tensor, g: Tensor) -> Tensor:
 
 
 class _Placement(torch.autograd.Function):
-    """(p, R) of a frame at q ``[N, D]`` (eqs. 16, 18); backward through the frame Jacobian."""
+    """(p, R) ``[N, F, 3]``, ``[N, F, 3, 3]`` of F frames at q ``[N, D]`` (eqs. 16, 18); backward through the
+    frame Jacobians."""
 
     @staticmethod
-    def forward(ctx: FunctionCtx, q: Tensor, kernel: object, frame: int, threads: int) -> tuple[Tensor, Tensor]:
+    def forward(ctx: FunctionCtx, q: Tensor, kernel: object, frames: list[int], threads: int) -> tuple[Tensor, Tensor]:
         n, d = q.shape
-        p, R = q.new_empty(n, 3), q.new_empty(n, 3, 3)
-        J = q.new_empty(n, 6, d) if ctx.needs_input_grad[0] else None
-        kernel.placement(_array(q), frame, _array(p), _array(R), None if J is None else _array(J), threads)
+        f = len(frames)
+        p, R = q.new_empty(n, f, 3), q.new_empty(n, f, 3, 3)
+        J = q.new_empty(n, f, 6, d) if ctx.needs_input_grad[0] else None
+        kernel.placement(_array(q), frames, _array(p), _array(R), None if J is None else _array(J), threads)
         if J is not None:
             ctx.save_for_backward(R, J)
         return p, R
@@ -115,8 +117,10 @@ class _Placement(torch.autograd.Function):
     @once_differentiable
     def backward(ctx: FunctionCtx, grad_p: Tensor, grad_R: Tensor) -> tuple[Tensor, None, None, None]:
         R, J = ctx.saved_tensors
-        w = _vex_skew(torch.bmm(R, grad_R.transpose(1, 2)))  # ⟨G, [ω_j]× R⟩ = ω_j · w
-        return _transpose_times(J, torch.cat([grad_p, w], dim=-1)), None, None, None
+        n, f, _, d = J.shape
+        w = _vex_skew(torch.bmm(R.reshape(n * f, 3, 3), grad_R.reshape(n * f, 3, 3).transpose(1, 2)))  # ⟨G, [ω_j]× R⟩ = ω_j · w
+        g = torch.cat([grad_p.reshape(n * f, 3), w], dim=-1).reshape(n, 1, f * 6)
+        return torch.bmm(g, J.reshape(n, f * 6, d)).squeeze(1), None, None, None
 
 
 class _Velocity(torch.autograd.Function):
@@ -146,24 +150,24 @@ def _flat(q: Tensor) -> Tensor:
     return q.reshape(-1, q.shape[-1]).contiguous()
 
 
-def placement(kernel: object, q: Tensor, frame: int, threads: int) -> tuple[Tensor, Tensor]:
-    """World position ``[..., 3]`` and rotation ``[..., 3, 3]`` of ``frame`` at q ``[..., D]`` (float64, CPU)."""
+def placement(kernel: object, q: Tensor, frames: list[int], threads: int) -> tuple[Tensor, Tensor]:
+    """World positions ``[..., F, 3]`` and rotations ``[..., F, 3, 3]`` of ``frames`` at q ``[..., D]`` (float64, CPU)."""
     batch, flat = q.shape[:-1], _flat(q)
-    n = thread_count(threads, flat.shape[0])
+    n, f = thread_count(threads, flat.shape[0]), len(frames)
     if torch.is_grad_enabled() and q.requires_grad:
-        p, R = _Placement.apply(flat, kernel, frame, n)
+        p, R = _Placement.apply(flat, kernel, list(frames), n)
     else:
-        p, R = flat.new_empty(flat.shape[0], 3), flat.new_empty(flat.shape[0], 3, 3)
-        kernel.placement(_array(flat), frame, _array(p), _array(R), None, n)
-    return p.reshape(*batch, 3), R.reshape(*batch, 3, 3)
+        p, R = flat.new_empty(flat.shape[0], f, 3), flat.new_empty(flat.shape[0], f, 3, 3)
+        kernel.placement(_array(flat), list(frames), _array(p), _array(R), None, n)
+    return p.reshape(*batch, f, 3), R.reshape(*batch, f, 3, 3)
 
 
 def jacobian(kernel: object, q: Tensor, frame: int, threads: int) -> Tensor:
     """The ``LOCAL_WORLD_ALIGNED`` frame Jacobian ``[..., 6, D]`` at q ``[..., D]``, not differentiable."""
     batch, flat = q.shape[:-1], _flat(q).detach()
     m, d = flat.shape
-    p, R, J = flat.new_empty(m, 3), flat.new_empty(m, 3, 3), flat.new_empty(m, 6, d)
-    kernel.placement(_array(flat), frame, _array(p), _array(R), _array(J), thread_count(threads, m))
+    p, R, J = flat.new_empty(m, 1, 3), flat.new_empty(m, 1, 3, 3), flat.new_empty(m, 1, 6, d)
+    kernel.placement(_array(flat), [frame], _array(p), _array(R), _array(J), thread_count(threads, m))
     return J.reshape(*batch, 6, d)
 
 

@@ -83,8 +83,9 @@ struct Stencil {
     for (int k = 0; k < 3; ++k) ws[k] = w.shape(k) == 1 ? 0 : w.strides(k) / static_cast<py::ssize_t>(sizeof(double));
   }
 
-  double block(py::ssize_t b, py::ssize_t t, py::ssize_t c, py::ssize_t s, py::ssize_t j) const {
-    return blocks[b * bs[0] + t * bs[1] + c * bs[2] + s * bs[3] + j * bs[4]];
+  // Component c of row t of sample b: its entry (s, j) is at [s * bs[3] + j * bs[4]].
+  const double* block_row(py::ssize_t b, py::ssize_t t, py::ssize_t c) const {
+    return blocks + b * bs[0] + t * bs[1] + c * bs[2];
   }
   double weight(py::ssize_t b, py::ssize_t t, py::ssize_t c) const { return weights[b * ws[0] + t * ws[1] + c * ws[2]]; }
 };
@@ -111,9 +112,10 @@ void gauss_newton(Strided blocks, Strided weights, int first, py::array ab, int 
         for (py::ssize_t c = 0; c < m; ++c) {
           const double w = st.weight(b, t, c);
           any = any || w != 0.0;
+          const double* row = st.block_row(b, t, c);
           for (py::ssize_t s = s0; s < s1; ++s)
             for (py::ssize_t j = 0; j < d; ++j) {
-              const double x = st.block(b, t, c, s, j);
+              const double x = row[s * st.bs[3] + j * st.bs[4]];
               f(c, (s - s0) * d + j) = x;
               fw(c, (s - s0) * d + j) = x * w;
             }
@@ -143,9 +145,10 @@ void gradient(Strided blocks, Strided coeff, int first, py::array grad, int thre
         for (py::ssize_t c = 0; c < st.m; ++c) {
           const double w = st.weight(b, t, c);
           if (w == 0.0) continue;
+          const double* row = st.block_row(b, t, c);
           for (py::ssize_t s = s0; s < s1; ++s) {
             double* g = out + (b * n + t + first + s) * d;
-            for (py::ssize_t j = 0; j < d; ++j) g[j] += st.block(b, t, c, s, j) * w;
+            for (py::ssize_t j = 0; j < d; ++j) g[j] += row[s * st.bs[3] + j * st.bs[4]] * w;
           }
         }
       }

@@ -12,6 +12,10 @@
 #include <pinocchio/algorithm/kinematics-derivatives.hpp>
 #include <pinocchio/algorithm/kinematics.hpp>
 
+#include <pybind11/stl.h>
+
+#include <utility>
+
 #include "common.hpp"
 
 namespace bandprec {
@@ -47,34 +51,41 @@ class Kinematics {
   int dof() const { return model_.nv; }
   py::ssize_t frames() const { return static_cast<py::ssize_t>(frames_.size()); }
 
-  // p[i], R[i]: the frame's world placement at q[i] (oMi[parent] * placement, after forwardKinematics);
-  // with jac (not None) also its LOCAL_WORLD_ALIGNED Jacobian [N, 6, D] (computeJointJacobians, getFrameJacobian).
-  void placement(Array q, int frame, py::array p_out, py::array r_out, py::object jac_out, int threads) {
+  // p[i, f], R[i, f]: the world placement of frames[f] at q[i] (oMi[parent] * placement, after one
+  // forwardKinematics per state); with jac (not None) also their LOCAL_WORLD_ALIGNED Jacobians [N, F, 6, D]
+  // (one computeJointJacobians per state, getFrameJacobian per frame).
+  void placement(Array q, std::vector<int> frames, py::array p_out, py::array r_out, py::object jac_out, int threads) {
     const py::ssize_t n = states(q, nullptr);
-    const pin::JointIndex joint = frame_of(frame).first;
-    const pin::SE3 placement = frame_of(frame).second;
-    double* p = output(p_out, {n, 3}, "p");
-    double* r = output(r_out, {n, 3, 3}, "R");
-    double* jac = optional_output(jac_out, {n, 6, model_.nv}, "jacobian");
-    const double* pq = q.data();
+    const py::ssize_t count = static_cast<py::ssize_t>(frames.size());
+    std::vector<std::pair<pin::JointIndex, pin::SE3>> chosen;
+    for (int f : frames) chosen.push_back(frame_of(f));
     const int nv = model_.nv;
+    double* p = output(p_out, {n, count, 3}, "p");
+    double* r = output(r_out, {n, count, 3, 3}, "R");
+    double* jac = optional_output(jac_out, {n, count, 6, nv}, "jacobian");
+    const double* pq = q.data();
     parallel_for(n, threads, [&](py::ssize_t, py::ssize_t begin, py::ssize_t end) {
       pin::Data data(model_);
       Eigen::VectorXd qi(nv);
       Matrix6x j(6, nv);
       for (py::ssize_t i = begin; i < end; ++i) {
         qi = Eigen::Map<const Eigen::VectorXd>(pq + i * nv, nv);
-        if (jac) {
+        if (jac)
           pin::computeJointJacobians(model_, data, qi);  // forwardKinematics included
-          j.setZero();
-          pin::getFrameJacobian(model_, data, joint, placement, pin::LOCAL_WORLD_ALIGNED, j);
-          Eigen::Map<RowMatrix6x>(jac + i * 6 * nv, 6, nv) = j;
-        } else {
+        else
           pin::forwardKinematics(model_, data, qi);
+        for (py::ssize_t f = 0; f < count; ++f) {
+          const auto& [joint, placement] = chosen[f];
+          const py::ssize_t at = i * count + f;
+          if (jac) {
+            j.setZero();
+            pin::getFrameJacobian(model_, data, joint, placement, pin::LOCAL_WORLD_ALIGNED, j);
+            Eigen::Map<RowMatrix6x>(jac + at * 6 * nv, 6, nv) = j;
+          }
+          const pin::SE3 oMf = data.oMi[joint] * placement;
+          Eigen::Map<Eigen::Vector3d>(p + 3 * at) = oMf.translation();
+          Eigen::Map<RowMatrix3>(r + 9 * at) = oMf.rotation();
         }
-        const pin::SE3 oMf = data.oMi[joint] * placement;
-        Eigen::Map<Eigen::Vector3d>(p + 3 * i) = oMf.translation();
-        Eigen::Map<RowMatrix3>(r + 9 * i) = oMf.rotation();
       }
     });
   }
@@ -162,7 +173,7 @@ void bind_kinematics(py::module_& m) {
            py::arg("frame_parents"), py::arg("frame_rotations"), py::arg("frame_translations"))
       .def_property_readonly("dof", &Kinematics::dof)
       .def_property_readonly("frames", &Kinematics::frames)
-      .def("placement", &Kinematics::placement, py::arg("q"), py::arg("frame"), py::arg("p"), py::arg("R"),
+      .def("placement", &Kinematics::placement, py::arg("q"), py::arg("frames"), py::arg("p"), py::arg("R"),
            py::arg("jacobian"), py::arg("threads"))
       .def("velocity", &Kinematics::velocity, py::arg("q"), py::arg("qdot"), py::arg("frame"), py::arg("out"),
            py::arg("dq"), py::arg("jacobian"), py::arg("threads"));

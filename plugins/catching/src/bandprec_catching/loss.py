@@ -65,14 +65,11 @@ def mount_clearance(
 ) -> torch.Tensor:
     """Σ over knots and ``frames`` of the squared depth by which a frame enters the space around the mount,
     ``[B]``: closer than ``radius`` to the vertical axis through the base and lower than ``height`` above it."""
-    total = torch.zeros(q.shape[0], dtype=q.dtype)
     bx, by, bz = base
-    for frame in frames:
-        p = kin.position(q, frame)
-        rho = torch.sqrt((p[..., 0] - bx) ** 2 + (p[..., 1] - by) ** 2 + 1e-12)
-        inside = torch.relu(radius - rho) * torch.relu(bz + height - p[..., 2])
-        total = total + inside.square().sum(-1)
-    return total
+    p, _ = kin.placements(q, frames)  # [B, T, F, 3]
+    rho = torch.sqrt((p[..., 0] - bx) ** 2 + (p[..., 1] - by) ** 2 + 1e-12)
+    inside = torch.relu(radius - rho) * torch.relu(bz + height - p[..., 2])
+    return inside.square().sum((-1, -2))
 
 
 def rebound_velocity(v_ball: torch.Tensor, v_bat: torch.Tensor, normal: torch.Tensor, restitution: float) -> torch.Tensor:
