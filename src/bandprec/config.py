@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from . import kernels
 from .errors import ConfigError
 from .layer import DynamicsLayer
 from .residuals import default_residuals
@@ -28,6 +29,10 @@ __all__ = ["TrainConfig", "build_layer", "load_config", "resolve_config"]
 
 
 def _default_workers() -> int:
+    """0 where the compiled kernels run (their threads use the cores already: a catching step took 48 ms
+    against 58 ms with one helper, docs/benchmarks.md); else one helper process on ≥ 2 cores."""
+    if kernels.mode() != "python" and kernels.available():
+        return 0
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return 1 if cores >= 2 else 0
 
