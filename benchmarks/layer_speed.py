@@ -25,6 +25,9 @@ import torch
 import bandprec
 from bandprec import ResidualContext, kernels, robots
 
+#: The original op's ratios to the same floor, as measured on this machine when issue 12 was filed (its
+#: TensorFlow build is not part of this repository, so it is not rerun here; it had no step control).
+ORIGINAL_OP = {"forward": "≈ 0.25 × (measured earlier)", "forward+backward": "2.1–2.5 × (issue 12)"}
 HOME = np.array([0.0, -1.57, 1.57, 0.0, 1.57, 0.0])
 
 
@@ -119,6 +122,18 @@ def main() -> None:
     print(f"{'case':58s} {'median ms':>10s} {'× floor':>8s}")
     for name, ms in med.items():
         print(f"{name:58s} {ms:10.2f} {ms / med['floor']:8.2f}")
+    path = paths[0]  # what a user gets: the compiled kernels where they are built
+    ratio = {k: v / med["floor"] for k, v in med.items()}
+    print(f"\nissue 12's layer targets, {path} path, default arguments ({'DynamicsLayer(robot, dt)'}: workers=0, step control on):")
+    print(f"{'':44s} {'measured':>9s} {'target':>8s}   the original C++/TensorFlow op")
+    rows = [
+        ("forward", ratio[f"forward, {path}"], "≤ 0.15", ORIGINAL_OP["forward"]),
+        ("forward + backward", ratio[f"forward+backward, {path} (workers=0)"], "≤ 0.75", ORIGINAL_OP["forward+backward"]),
+        ("forward + backward, no step control (as the op)", ratio[f"forward+backward, no step control, {path} (workers=0)"],
+         "", ORIGINAL_OP["forward+backward"]),
+    ]
+    for label, value, target, op in rows:
+        print(f"{label:44s} {value:8.2f}× {target:>8s}   {op}")
     for layer in layers.values():
         layer.close()
 

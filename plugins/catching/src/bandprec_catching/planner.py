@@ -17,7 +17,8 @@ from bandprec.errors import CheckpointError
 from bandprec.rundir import FORMAT, RunDir, load_checkpoint, load_run, load_weights, save_atomic
 
 from .ball import GRAVITY
-from .refinement import METHODS, Method, _threads_for
+from .inference import FrozenModel
+from .refinement import METHODS, Method, _threads_for, catch_distances, correct_catches
 from .refinement import refine as refine_plans
 from .scene import SceneConfig
 from .task import Catching
@@ -148,34 +149,41 @@ class Catcher:
         bad = np.flatnonzero(~(np.isfinite(p0).all(axis=1) & np.isfinite(v0).all(axis=1)))
         if len(bad):
             raise ValueError(f"p0 and v0 must be finite; throw(s) {bad[:10].tolist()} hold NaN or infinity")
-        throws = torch.from_numpy(np.concatenate([p0, v0], axis=1))
-        with _threads_for(len(throws)):
-            timing = self.model.timing(throws)
-        # within 4σ all of the catch-time network's inputs, and so t_catch, are finite (NaN fails the test)
-        served = (timing["ok"] & (timing["input_z"] <= MAX_Z_SCORE)).numpy()
-        n, q_start = len(p0), self.model.q0.detach().numpy().copy()
-        geometry, refined = self.task.geometry, None
-        if served.all():  # the common case, without copies
-            traj = refine_plans(geometry, self.model, throws, method, iterations, timing)
-            x = traj.extras
-            q, t_catch, p_catch, v_catch = traj.q.numpy(), x["t_catch"].numpy(), x["p_catch"].numpy(), x["v_catch"].numpy()
-            error = x["catch_error"].numpy()
-            refined = x["refined"].numpy() if "refined" in x else None
+        throws = np.concatenate([p0, v0], axis=1)
+        if method in ("kinematic", "none"):  # the common case: the networks in NumPy (bandprec_catching.inference)
+            frozen = FrozenModel.of(self.model)
+            timing = frozen.timing(throws)
         else:
-            q = np.broadcast_to(q_start, (n, geometry.knots, len(q_start))).copy()
-            t_catch, p_catch, v_catch, error = np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3)), np.full(n, np.nan)
-            refined = np.zeros(n, dtype=bool) if method in ("kinematic", "both") else None
-            if served.any():
-                index = torch.from_numpy(served)
-                traj = refine_plans(
-                    geometry, self.model, throws[index], method, iterations, {k: v[index] for k, v in timing.items()}
+            with _threads_for(len(throws)):
+                timing = {k: v.numpy() for k, v in self.model.timing(torch.from_numpy(throws)).items()}
+        # within 4σ all of the catch-time network's inputs, and so t_catch, are finite (NaN fails the test)
+        served = timing["ok"] & (timing["input_z"] <= MAX_Z_SCORE)
+        n, q_start = len(p0), self.model.q0.detach().numpy().copy()
+        geometry = self.task.geometry
+        q = np.broadcast_to(q_start, (n, geometry.knots, len(q_start))).copy()
+        t_catch, p_catch, v_catch, error = np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3)), np.full(n, np.nan)
+        refined = np.zeros(n, dtype=bool) if method in ("kinematic", "both") else None
+        if served.any():
+            sub = {k: v[served] for k, v in timing.items()}
+            t_catch[served], p_catch[served], v_catch[served] = sub["t_catch"], sub["p_catch"], sub["v_catch"]
+            if method in ("kinematic", "none"):
+                knots = frozen.trajectory(sub)
+                start = np.broadcast_to(q_start, (len(knots), len(q_start)))
+                if method == "kinematic":
+                    q[served], refined[served], error[served] = correct_catches(
+                        geometry, knots, start, sub["t_catch"], sub["p_catch"]
+                    )
+                else:
+                    q[served] = knots
+                    error[served] = catch_distances(geometry, knots, start, sub["t_catch"], sub["p_catch"])
+            else:
+                x = refine_plans(
+                    geometry, self.model, torch.from_numpy(throws[served]), method, iterations,
+                    {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sub.items()},
                 )
-                x = traj.extras
-                q[served], t_catch[served] = traj.q.numpy(), x["t_catch"].numpy()
-                p_catch[served], v_catch[served] = x["p_catch"].numpy(), x["v_catch"].numpy()
-                error[served] = x["catch_error"].numpy()
+                q[served], error[served] = x.q.numpy(), x.extras["catch_error"].numpy()
                 if refined is not None:
-                    refined[served] = x["refined"].numpy()
+                    refined[served] = x.extras["refined"].numpy()
         with np.errstate(invalid="ignore"):
             ok = served & (error <= tolerance)
         return Plan(
@@ -186,12 +194,12 @@ class Catcher:
 
 
 def _reasons(
-    ok: np.ndarray, p0: np.ndarray, v0: np.ndarray, timing: Mapping[str, torch.Tensor], error: np.ndarray,
+    ok: np.ndarray, p0: np.ndarray, v0: np.ndarray, timing: Mapping[str, np.ndarray], error: np.ndarray,
     refined: np.ndarray | None, tolerance: float,
 ) -> np.ndarray:
     """Per throw, why it is not ok ("" where it is): the first of the planner's checks it fails."""
     reason = [""] * len(ok)
-    z, crosses, t_catch = timing["input_z"].numpy(), timing["ok"].numpy(), timing["t_catch"].numpy()
+    z, crosses, t_catch = timing["input_z"], timing["ok"], timing["t_catch"]
     for i in np.flatnonzero(~ok):
         with np.errstate(over="ignore", invalid="ignore"):  # absurd but finite throws (coordinates near 1e308)
             overflow = not (np.isfinite(v0[i, 2] ** 2 - 2.0 * GRAVITY[2] * p0[i, 2]) and np.isfinite(z[i])

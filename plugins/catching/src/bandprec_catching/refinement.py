@@ -27,7 +27,10 @@ from bandprec import Trajectory
 from .geometry import CatchGeometry, HasGeometry, geometry_of
 from .interpolation import at_time, joint_path
 
-__all__ = ["METHODS", "Method", "catch_distance", "kinematic_correction", "network_passes", "network_refinement", "refine"]
+__all__ = [
+    "METHODS", "Method", "catch_distance", "catch_distances", "correct_catches", "kinematic_correction", "network_passes",
+    "network_refinement", "refine",
+]
 
 Method = Literal["none", "network", "kinematic", "both"]
 METHODS: tuple[str, ...] = ("none", "network", "kinematic", "both")
@@ -115,6 +118,7 @@ def _catch_steps(
     plane = rotation[:, :, :2].transpose(0, 2, 1).copy()  # the bat's x and y axes at qc: R_z stays orthogonal to both
     tilt = np.stack([plane[:, 1], -plane[:, 0]], axis=1)  # d(x·z) = y·ω, d(y·z) = −x·ω
     delta = np.zeros_like(qc)
+    regulariser = damping * np.eye(5)
     for k in range(iterations + 1):
         if k:
             linearise(qc + delta)
@@ -127,7 +131,7 @@ def _catch_steps(
         a[:, :3] = jac[:, :3]
         a[:, 3:] = tilt @ jac[:, 3:]
         at = a.transpose(0, 2, 1)
-        step = (at @ np.linalg.solve(a @ at + damping * np.eye(5), b[:, :, None]))[:, :, 0]
+        step = (at @ np.linalg.solve(a @ at + regulariser, b[:, :, None]))[:, :, 0]
         delta += step * np.minimum(1.0, MAX_STEP / np.abs(step).max(axis=1, initial=1e-300))[:, None]
     return delta, np.abs(b).max(axis=1) < tolerance, first, np.linalg.norm(b[:, :3], axis=1)
 
@@ -147,23 +151,30 @@ def kinematic_correction(
     spins the bat about its axis, stays put. Joint ranges are not enforced. ``geometry``: the task's (or the task).
     """
     geo = geometry_of(geometry)
-    robot = geo.robot
     q = trajectory.q.detach().to(torch.float64)
-    qn = q.numpy()
     start = trajectory.q_start.detach().to(torch.float64).numpy()
-    qc, last = _catch_configuration(qn, start, trajectory.extras["t_catch"].detach().numpy(), geo.dt)
-    target = trajectory.extras["p_catch"].detach().numpy()
+    t_catch, target = trajectory.extras["t_catch"].detach().numpy(), trajectory.extras["p_catch"].detach().numpy()
+    corrected, converged, error = correct_catches(geo, q.numpy(), start, t_catch, target, iterations, tolerance, damping)
+    extras = {**trajectory.extras, "refined": torch.from_numpy(converged), "catch_error": torch.from_numpy(error)}
+    return Trajectory(torch.from_numpy(corrected), trajectory.q_start, extras)
+
+
+def correct_catches(
+    geo: CatchGeometry, q: np.ndarray, start: np.ndarray, t_catch: np.ndarray, target: np.ndarray,
+    iterations: int = 10, tolerance: float = 1e-7, damping: float = 1e-12,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`kinematic_correction` on arrays: the knots ``q`` ``[B, T, D]`` and start ``[B, D]``, the catch
+    times ``[B]`` and positions ``[B, 3]`` → the corrected knots, whether each converged, the catch errors (m)."""
+    qc, last = _catch_configuration(q, start, t_catch, geo.dt)
     delta, converged, before, after = _catch_steps(
-        robot.model, robot.data, geo.frame, qc, target, iterations, tolerance, damping
+        geo.robot.model, geo.robot.data, geo.frame, qc, target, iterations, tolerance, damping
     )
     converged &= last >= 1  # the ramp cannot move a catch before knot 1 (its other end is the fixed start)
     delta[~converged] = 0.0
     knots = np.arange(1, q.shape[1] + 1, dtype=np.float64)
     ramp = _ramp(knots[None, :] / np.maximum(last, 1)[:, None])[:, :, None]  # [B, T, 1]: 1 from the knot before the catch
     # the ramp is 1 at both knots around t_catch, so q(t_catch) = qc + Δ: the solve's last residual is the plan's error
-    error = np.where(converged, after, before)
-    extras = {**trajectory.extras, "refined": torch.from_numpy(converged), "catch_error": torch.from_numpy(error)}
-    return Trajectory(q + torch.from_numpy(ramp * delta[:, None]), trajectory.q_start, extras)
+    return q + ramp * delta[:, None], converged, np.where(converged, after, before)
 
 
 def _catch_configuration(q: np.ndarray, start: np.ndarray, t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -177,12 +188,16 @@ def catch_distance(geometry: CatchGeometry | HasGeometry, trajectory: Trajectory
     """‖f(q(t_catch)) − p_catch‖ per throw (m) with Pinocchio: the cheap twin of ``evaluation.catch_error``
     (q(t) of eq. 4 by :func:`~bandprec_catching.interpolation.joint_path`, then a few µs per throw)."""
     geo = geometry_of(geometry)
-    model, data = geo.robot.model, geo.robot.data
-    q = trajectory.q.detach().to(torch.float64).numpy()
     start = trajectory.q_start.detach().to(torch.float64).numpy()
-    start = start if start.ndim == 2 else start[:, 1]
-    t = trajectory.extras["t_catch"].detach().to(torch.float64).numpy()
-    target = trajectory.extras["p_catch"].detach().numpy()
+    return catch_distances(
+        geo, trajectory.q.detach().to(torch.float64).numpy(), start if start.ndim == 2 else start[:, 1],
+        trajectory.extras["t_catch"].detach().to(torch.float64).numpy(), trajectory.extras["p_catch"].detach().numpy(),
+    )
+
+
+def catch_distances(geo: CatchGeometry, q: np.ndarray, start: np.ndarray, t: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """:func:`catch_distance` on arrays (knots ``[B, T, D]``, start ``[B, D]``, times ``[B]``, targets ``[B, 3]``)."""
+    model, data = geo.robot.model, geo.robot.data
     out = np.empty(len(q))
     for i, qc in enumerate(joint_path(q, start, geo.dt, t[:, None])[:, 0]):
         pin.forwardKinematics(model, data, qc)
