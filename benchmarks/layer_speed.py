@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import time
 
 import numpy as np
 import pinocchio as pin
@@ -24,6 +23,8 @@ import torch
 
 import bandprec
 from bandprec import ResidualContext, kernels, robots
+
+from _timing import interleaved, on_path  # isort: skip (benchmarks/)
 
 #: The original op's ratios to the same floor, as measured on this machine when issue 12 was filed (its
 #: TensorFlow build is not part of this repository, so it is not rerun here; it had no step control).
@@ -39,15 +40,6 @@ def sample_trajectories(batch: int, knots: int, dt: float, seed: int = 0) -> tup
     q = HOME + s[None, :, None] * (goal - HOME)[:, None, :]
     start = np.broadcast_to(HOME, (batch, 6)).copy()
     return torch.from_numpy(q).requires_grad_(), torch.from_numpy(start)
-
-
-def median_ms(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
 
 
 def main() -> None:
@@ -75,12 +67,6 @@ def main() -> None:
         for path in paths for w in (0, 1) for tr in (True, False)
     }
 
-    def on_path(path, fn):
-        def run() -> None:  # helper processes read the variable when they start (in the warm-up)
-            os.environ["BANDPREC_KERNELS"] = path
-            fn()
-
-        return run
     def forward(layer):
         def run() -> None:
             with torch.no_grad():
@@ -106,14 +92,7 @@ def main() -> None:
             cases[f"forward+backward, no step control, {path} (workers={w})"] = on_path(
                 path, forward_backward(layers[path, w, False])
             )
-    for fn in cases.values():  # warm-up: starts the worker process, fills caches
-        fn()
-    results: dict[str, list[float]] = {k: [] for k in cases}
-    rounds = 5
-    for _ in range(rounds):  # interleaved, so that drifts in machine load hit all cases alike
-        for name, fn in cases.items():
-            results[name].append(median_ms(fn, max(1, args.repeats // rounds)))
-    med = {k: float(np.median(v)) for k, v in results.items()}
+    med = interleaved(cases, args.repeats)
     print(f"UR10, B = {args.batch}, T = {args.knots}: {qs.shape[0]} states; {platform.processor() or platform.machine()}, "
           f"torch {torch.__version__}, pinocchio {pin.__version__}, {torch.get_num_threads()} torch threads, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
@@ -125,7 +104,7 @@ def main() -> None:
     path = paths[0]  # what a user gets: the compiled kernels where they are built
     ratio = {k: v / med["floor"] for k, v in med.items()}
     print(f"\nissue 12's layer targets, {path} path, default arguments ({'DynamicsLayer(robot, dt)'}: workers=0, step control on):")
-    print(f"{'':44s} {'measured':>9s} {'target':>8s}   the original C++/TensorFlow op")
+    print(f"{'':50s} {'measured':>9s} {'target':>8s}   the original C++/TensorFlow op")
     rows = [
         ("forward", ratio[f"forward, {path}"], "≤ 0.15", ORIGINAL_OP["forward"]),
         ("forward + backward", ratio[f"forward+backward, {path} (workers=0)"], "≤ 0.75", ORIGINAL_OP["forward+backward"]),
@@ -133,7 +112,7 @@ def main() -> None:
          "", ORIGINAL_OP["forward+backward"]),
     ]
     for label, value, target, op in rows:
-        print(f"{label:44s} {value:8.2f}× {target:>8s}   {op}")
+        print(f"{label:50s} {value:8.2f}× {target:>8s}   {op}")
     for layer in layers.values():
         layer.close()
 

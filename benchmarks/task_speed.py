@@ -26,9 +26,7 @@ import io
 import os
 import platform
 import pstats
-import time
 
-import numpy as np
 import torch
 
 import pinocchio as pin  # isort: skip (after torch: the user's order)
@@ -39,33 +37,7 @@ from bandprec.errors import CheckpointError
 from bandprec.tasks import load_task
 from bandprec.train import _make_optimizer, _train_step
 
-
-def median_ms(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
-
-
-def on_path(path: str, fn):
-    def run() -> None:
-        os.environ["BANDPREC_KERNELS"] = path
-        fn()
-
-    return run
-
-
-def interleaved(cases: dict, repeats: int, rounds: int = 5) -> dict[str, float]:
-    """Medians over ``rounds`` interleaved rounds of per-round medians (after one warm-up call each)."""
-    for fn in cases.values():
-        fn()
-    results: dict[str, list[float]] = {k: [] for k in cases}
-    for _ in range(rounds):
-        for name, fn in cases.items():
-            results[name].append(median_ms(fn, max(1, repeats // rounds)))
-    return {k: float(np.median(v)) for k, v in results.items()}
+from _timing import interleaved, on_path  # isort: skip (benchmarks/)
 
 
 def training_step(repeats: int, profile: bool) -> None:
