@@ -16,14 +16,12 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import torch  # noqa: E402
-from bandprec_catching import Catcher, refine, sample_throws  # noqa: E402
-from bandprec_catching.evaluation import median_ms  # noqa: E402
+import torch
+from bandprec_catching import Catcher, refine, sample_throws
+from bandprec_catching.evaluation import median_ms
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _sections import write_section  # noqa: E402
+from _sections import write_section  # noqa: E402 (benchmarks/ on the path first)
 
 NAMES = {"kinematic": "ours (kinematic)", "network": "the paper's (network, one pass)", "none": "none"}
 
@@ -59,8 +57,9 @@ Regenerate (on an idle machine) with
 {command}
 
 Milliseconds per ball on {platform.machine()} ({os.cpu_count()} cores; single balls run on one
-thread): one ball at a time, the median of {args.repeats} calls of `refine` (the networks and the
-refinement) and of the whole `Catcher.plan` (with the input checks and the conversion to NumPy),
+thread): one ball at a time, the median of {args.repeats} calls of `refine` (the networks in torch and the
+refinement) and of the whole `Catcher.plan` (with the input checks; with our refinement or none it runs
+the networks in NumPy, `bandprec_catching.inference`),
 and batches of 256 and 1000 throws through `Catcher.plan`. The model: {args.model or "the shipped one"}.
 The paper: ≈ 2 ms per ball with its refinement (TensorFlow, a notebook CPU).
 

@@ -1,6 +1,6 @@
 """Speed of the DynamicsLayer against the floor of a bare Python loop of Pinocchio calls.
 
-    .venv/bin/python benchmarks/layer_speed.py [--batch 16] [--knots 225] [--repeats 30]
+    .venv/bin/python benchmarks/layer_speed.py [--batch 16] [--knots 225] [--repeats 30] [--phases]
 
 The floor is the loop of B·(T+1) ``pinocchio.computeRNEADerivatives`` calls from Python
 on the layer's own states, with no copies: what any Python-side use of Pinocchio's
@@ -16,13 +16,17 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
+import time
 
 import numpy as np
 import pinocchio as pin
 import torch
 
 import bandprec
-from bandprec import ResidualContext, kernels, robots
+from bandprec import ResidualContext, band, dynamics, kernels, robots
+from bandprec import backward as backward_module
+from bandprec.backward import Backward
 
 from _timing import interleaved, on_path  # isort: skip (benchmarks/)
 
@@ -47,6 +51,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--knots", type=int, default=225)
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--phases", action="store_true",
+                        help="also print where the default forward + backward spends its time, and its page faults")
     args = parser.parse_args()
     dt = 0.008
     robot = robots.ur10()
@@ -113,8 +119,61 @@ def main() -> None:
     ]
     for label, value, target, op in rows:
         print(f"{label:50s} {value:8.2f}× {target:>8s}   {op}")
+    if args.phases:
+        phases(on_path(paths[0], forward_backward(layers[paths[0], 0, True])), args.repeats)
     for layer in layers.values():
         layer.close()
+
+
+#: The parts of a backward that :func:`phases` times: (module, name, label), outermost first.
+PHASES = [
+    (Backward, "run", "Backward.run (the whole backward)"),
+    (Backward, "assemble", "  assemble: linearization, H and g"),
+    (dynamics, "torque_jacobian", "    the knot Jacobian of τ (derivative loop)"),
+    (band, "gauss_newton", "    H (band assembly)"),
+    (band, "gradient", "    g"),
+    (Backward, "sane_steps", "  the steps and their check at q − s"),
+    (backward_module, "trust_region_steps", "    trust-region steps (factorizations, solves)"),
+    (Backward, "residuals", "    residuals at q − s (and the forward's)"),
+    (dynamics, "torque", "      τ (rnea)"),
+]
+
+
+def phases(fn, repeats: int) -> None:
+    """Wall time and page faults of each part of :data:`PHASES` per call of ``fn``, in one process."""
+    totals: dict[str, list[float]] = {label: [0.0, 0.0] for *_, label in PHASES}
+
+    def timed(f, label):
+        def wrapper(*a, **k):
+            f0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                totals[label][0] += time.perf_counter() - t0
+                totals[label][1] += resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+
+        return wrapper
+
+    originals = [(owner, name, getattr(owner, name)) for owner, name, _ in PHASES]
+    for (owner, name, label), (_, _, f) in zip(PHASES, originals):
+        setattr(owner, name, timed(f, label))
+    try:
+        fn()
+        for value in totals.values():
+            value[:] = [0.0, 0.0]
+        f0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        wall, faults = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+    finally:
+        for owner, name, f in originals:
+            setattr(owner, name, f)
+    print(f"\nwhere the default forward + backward spends its time ({os.environ.get('BANDPREC_KERNELS')} path, mean of "
+          f"{repeats} calls; BANDPREC_KEEP_MEMORY={os.environ.get('BANDPREC_KEEP_MEMORY')}):")
+    print(f"{'part':50s} {'ms':>7s} {'page faults':>12s}")
+    print(f"{'forward + backward':50s} {1e3 * wall / repeats:7.2f} {faults / repeats:12.0f}")
+    for label, (seconds, count) in totals.items():
+        print(f"{label:50s} {1e3 * seconds / repeats:7.2f} {count / repeats:12.0f}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,7 @@
-"""bandprec.memory: freed memory stays with the process, so a backward does not fault its arrays in again."""
+"""bandprec.memory: freed memory stays with the process, so a backward does not fault its arrays in again.
+
+    .venv/bin/python tests/test_memory.py     # prints the faults and time per backward, with and without
+"""
 
 from __future__ import annotations
 
@@ -11,7 +14,7 @@ import pytest
 from bandprec import memory
 
 SCRIPT = """
-import resource, numpy as np, torch, bandprec
+import resource, time, numpy as np, torch, bandprec
 from bandprec import robots
 robot = robots.ur10()
 rng = np.random.default_rng(0)
@@ -22,26 +25,34 @@ def step():
     (sum(losses.values()).sum() + 1e-3 * q_out.square().sum()).backward()
 for _ in range(3):
     step()
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(5):
+before, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+for _ in range(10):
     step()
-print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 5)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10, 1e3 * (time.perf_counter() - t0) / 10)
 """
 
 
-def faults_per_backward(**env: str) -> float:
+def faults_and_ms(**env: str) -> tuple[float, float]:
+    """Page faults and ms per forward + backward (B = 16, T = 225, UR10, defaults) in a fresh process."""
     out = subprocess.run([sys.executable, "-c", SCRIPT], env={**os.environ, **env}, capture_output=True, text=True,
                          check=True, timeout=300)
-    return float(out.stdout.split()[-1])
+    faults, ms = out.stdout.split()[-2:]
+    return float(faults), float(ms)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_backward_reuses_its_memory():
     """With the default, a B = 16, T = 225 backward faults in almost no page (≈ 4 500 without: its 3 MB arrays)."""
-    kept, returned = faults_per_backward(), faults_per_backward(BANDPREC_KEEP_MEMORY="0")
+    (kept, _), (returned, _) = faults_and_ms(), faults_and_ms(BANDPREC_KEEP_MEMORY="0")
     assert kept < 300 < 1000 < returned, (kept, returned)
 
 
 def test_can_be_turned_off(monkeypatch):
     monkeypatch.setenv("BANDPREC_KEEP_MEMORY", "0")
     assert memory.keep_freed_memory() is False
+
+
+if __name__ == "__main__":  # the figures of docs/layer.md ("Memory")
+    for label, env in (("default", {}), ("BANDPREC_KEEP_MEMORY=0", {"BANDPREC_KEEP_MEMORY": "0"})):
+        faults, ms = faults_and_ms(**env)
+        print(f"{label:24s} {faults:8.0f} page faults, {ms:6.1f} ms per forward + backward")

@@ -1,11 +1,10 @@
 """The process's allocator keeps freed memory for reuse (glibc), instead of returning it to the OS.
 
 A backward allocates and frees a few dozen arrays of 0.1–3 MB (the knot Jacobian, the band of H,
-the step check's copies). glibc hands memory above its trim threshold back to the OS on every
-free, so each call faults it in again: ≈ 4 500 page faults per B = 16, T = 225 UR10 backward,
-which cost ≈ 25 ms with the kernels' two threads on the development machine (a virtual machine,
-where concurrent faults are dear), against ≈ 30 ms for the whole backward without them
-(docs/benchmarks.md). :func:`keep_freed_memory` raises glibc's thresholds (``mallopt``):
+the step check's copies). glibc hands such memory back to the OS on every free, so each call faults
+it in again: ≈ 4 300 page faults per B = 16, T = 225 UR10 forward + backward, 43 ms against 28 ms
+without them on the development machine (docs/layer.md, "Memory"; ``python tests/test_memory.py``).
+:func:`keep_freed_memory` raises glibc's thresholds (``mallopt``):
 allocations up to 32 MB come from the heap (glibc's own dynamic limit) and up to 256 MB of freed
 heap is kept. It is called when bandprec is imported, unless ``BANDPREC_KEEP_MEMORY=0``; elsewhere
 than glibc it does nothing.
