@@ -94,6 +94,8 @@ def training_step(repeats: int, profile: bool) -> None:
     print(f"{'case':40s} {'median ms':>10s} {'× floor':>8s}")
     for name, ms in med.items():
         print(f"{name:40s} {ms:10.2f} {ms / med['floor']:8.2f}")
+    print(f"issue 12's target: a catching step {med[f'training step, {paths[0]}'] / med['floor']:.2f} × the floor on the "
+          f"{paths[0]} path (target ≤ 3 ×; ≈ 7 × when the issue was filed)")
     if profile and "compiled" in paths:
         run = step("compiled")
         profiler = cProfile.Profile()
@@ -140,6 +142,8 @@ def planning(model_path: str | None, balls: int) -> None:
     print(f"{'case':40s} {'median ms':>10s}")
     for name, ms in med.items():
         print(f"{name:40s} {ms:10.3f}")
+    print(f"issue 12's target: one ball through Catcher.plan with our refinement {med[f'Catcher.plan (kinematic), {paths[0]}']:.3f} "
+          "ms (target ≤ 0.5 ms; 1.0–1.1 ms when the issue was filed; the paper ≈ 2 ms)")
 
 
 def main() -> None:

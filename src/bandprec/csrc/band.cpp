@@ -66,7 +66,7 @@ struct Stencil {
     if (blk.ndim() != 5) throw py::value_error("blocks must be [B, rows, m, S, d]");
     if (w.ndim() != 3) throw py::value_error("weights must be [B, rows, m]");
     batch = batch_;
-    rows = w.shape(1);
+    rows = std::max(blk.shape(1), w.shape(1));
     m = blk.shape(2);
     slots = blk.shape(3);
     d = d_;
