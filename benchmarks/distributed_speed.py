@@ -1,4 +1,5 @@
-r"""Training speed: one process (``--workers 0``, and today's default ``--workers 1``) against two ranks
+r"""Training speed: one process (``--workers 0``, the default where the compiled kernels run, and ``--workers 1``,
+the default on the Python path) against two ranks
 (``--nproc 2`` and ``torchrun --nproc-per-node 2``), same config and seed, side by side.
 
     .venv/bin/python benchmarks/distributed_speed.py [--task catching] [--steps 150] [--repeats 3]
@@ -89,8 +90,8 @@ def main() -> None:
 
     ratio("wall time, --nproc 2 / workers=0", "--nproc 2", "workers=0", med_wall, "≤ 0.75")
     ratio("wall time, --nproc 2 / workers=1", "--nproc 2", "workers=1", med_wall, "≤ 0.75")
-    ratio("steps/s, --nproc 2 / workers=1 (today's default)", "--nproc 2", "workers=1", med_rate, "≥ 1.7 for catching")
-    ratio("steps/s, --nproc 2 / workers=0", "--nproc 2", "workers=0", med_rate, "—")
+    ratio("steps/s, --nproc 2 / workers=1 (the Python path's default)", "--nproc 2", "workers=1", med_rate, "≥ 1.7 for catching")
+    ratio("steps/s, --nproc 2 / workers=0 (the default with the compiled kernels)", "--nproc 2", "workers=0", med_rate, "—")
     ref = last.get("workers=0") or next(iter(last.values()))
     for m, row in last.items():
         rel = max(abs(row[k] - ref[k]) / max(abs(ref[k]), 1e-300) for k in ref)
