@@ -1,11 +1,14 @@
-"""The compiled kernels: batched τ and ∂τ/∂(q, q̇, q̈) on their own threads, the GIL released.
+"""The compiled kernels: batched dynamics, band Gauss–Newton and task kinematics on their own threads, the GIL released.
 
-``bandprec._kernels`` (``src/bandprec/csrc/``, built by ``pip install``) runs Pinocchio's
-own ``rnea`` and ``computeRNEADerivatives`` from the pin wheel's ``libpinocchio_default`` over a
-batch of states, ``threads`` threads over the batch, and writes into the caller's arrays.
-:mod:`bandprec.dynamics` uses it when it is importable; ``BANDPREC_KERNELS=python`` forces the
-Python reference path (one Pinocchio call per state from Python), ``BANDPREC_KERNELS=compiled``
-makes its absence an error.
+``bandprec._kernels`` (``src/bandprec/csrc/``, built by ``pip install``) runs Pinocchio's own
+``rnea`` and ``computeRNEADerivatives`` from the pin wheel's ``libpinocchio_default`` over a batch
+of states (``dynamics.cpp``), the band assembly, solves and trust-region steps of
+:mod:`bandprec.band` and :mod:`bandprec.trust_region` (``band.cpp``, SciPy's LAPACK) and the frame
+kinematics of :mod:`bandprec.kinematics_kernels` (``kinematics.cpp``), ``threads`` threads over the
+batch, writing into the caller's arrays. The modules that use it take the compiled path when it is
+importable; ``BANDPREC_KERNELS=python`` forces their Python reference paths (one Pinocchio call per
+state from Python, torch's products, LAPACK from Python), ``BANDPREC_KERNELS=compiled`` makes its
+absence an error.
 
 The robot's model crosses to C++ as arrays (joint types and axes, parents, placements,
 inertias, armature, gravity) and is rebuilt there with Pinocchio's own ``addJoint``, so no C++
