@@ -134,8 +134,9 @@ class DynamicsLayer(nn.Module):
             original op) or ``"exact"`` (the plain gradient Σ_k w_k ∂L_k/∂q_start).
         precondition: if false, the backward returns the plain gradient
             Σ_k w_k ∇L_k + g (the same loss, no H⁻¹), to measure what H⁻¹ is worth.
-        threads: threads of the dynamics (the compiled kernels' own over the batch, or ``rneaInParallel``'s on
-            the Python path; default: ``BANDPREC_THREADS``, else the usable cores; :mod:`bandprec.kernels`).
+        threads: threads of the compiled kernels over the batch (the dynamics, the band assembly, the solves and
+            trust-region steps), or of ``rneaInParallel`` on the Python path; default: ``BANDPREC_THREADS``, else
+            the usable cores (:mod:`bandprec.kernels`).
         workers: helper processes that take shares of the batch in the backward
             (0: all in this process; at most :func:`bandprec.workers.max_workers`); see
             :mod:`bandprec.workers`, also for what happens when a helper fails.
