@@ -82,3 +82,19 @@ def test_plan_matches_refine(method):
     close(plan.catch_error, traj.extras["catch_error"].numpy(), 1e-8)
     if method == "kinematic":
         np.testing.assert_array_equal(plan.refined, traj.extras["refined"].numpy())
+
+
+def test_another_model_class_plans_in_torch(monkeypatch):
+    """A model that is not exactly a CatchingModel (a subclass may change its forward) is planned in torch."""
+    class Tweaked(type(SHIPPED.model)):
+        pass
+
+    model = SHIPPED.task.build_model()
+    model.load_state_dict(SHIPPED.model.state_dict())
+    model.__class__ = Tweaked
+    catcher = Catcher(SHIPPED.task, model)
+    monkeypatch.setattr(FrozenModel, "of", lambda m: pytest.fail("the NumPy path was taken for a subclass"))
+    throws = sample_throws(5, torch.Generator().manual_seed(3))
+    plan = catcher.plan(throws[:, :3].numpy(), throws[:, 3:].numpy())
+    monkeypatch.undo()
+    close(plan.q, SHIPPED.plan(throws[:, :3].numpy(), throws[:, 3:].numpy()).q, 1e-10)

@@ -18,6 +18,7 @@ from bandprec.rundir import FORMAT, RunDir, load_checkpoint, load_run, load_weig
 
 from .ball import GRAVITY
 from .inference import FrozenModel
+from .networks import CatchingModel
 from .refinement import METHODS, Method, _threads_for, catch_distances, correct_catches
 from .refinement import refine as refine_plans
 from .scene import SceneConfig
@@ -150,8 +151,9 @@ class Catcher:
         if len(bad):
             raise ValueError(f"p0 and v0 must be finite; throw(s) {bad[:10].tolist()} hold NaN or infinity")
         throws = np.concatenate([p0, v0], axis=1)
-        if method in ("kinematic", "none"):  # the common case: the networks in NumPy (bandprec_catching.inference)
-            frozen = FrozenModel.of(self.model)
+        # the common case: the networks in NumPy (bandprec_catching.inference); another model class runs in torch
+        frozen = FrozenModel.of(self.model) if method in ("kinematic", "none") and type(self.model) is CatchingModel else None
+        if frozen is not None:
             timing = frozen.timing(throws)
         else:
             with _threads_for(len(throws)):
@@ -166,7 +168,7 @@ class Catcher:
         if served.any():
             sub = {k: v[served] for k, v in timing.items()}
             t_catch[served], p_catch[served], v_catch[served] = sub["t_catch"], sub["p_catch"], sub["v_catch"]
-            if method in ("kinematic", "none"):
+            if frozen is not None:
                 knots = frozen.trajectory(sub)
                 start = np.broadcast_to(q_start, (len(knots), len(q_start)))
                 if method == "kinematic":
