@@ -115,10 +115,22 @@ def test_kernel_arguments_are_checked():
         k.matvec(ab, x[:, :4], np.empty((2, 5)), 1)
     with pytest.raises(ValueError, match="out must be a writeable C-contiguous float64"):
         k.matvec(ab, x, np.empty((5, 2)).T, 1)
-    with pytest.raises(ValueError, match="info must be a writeable int32"):
+    with pytest.raises(ValueError, match="info must be a writeable C-contiguous int32"):
         k.solve(ab, x, 0.0, np.empty((2, 5)), np.zeros(2), 1)
+    with pytest.raises(ValueError, match="info must be a writeable C-contiguous int32"):
+        k.solve(ab, x, 0.0, np.empty((2, 5)), np.zeros(4, dtype=np.int32)[::2], 1)
+    with pytest.raises(ValueError, match="out must not overlap x"):
+        y = np.ones((2, 5))
+        k.matvec(ab, y, y, 1)
+    with pytest.raises(ValueError, match=r"u \+ 1 >= 1"):
+        k.matvec(np.ones((2, 5, 0)), x, np.empty((2, 5)), 1)
+    with pytest.raises(ValueError, match=r"x must have shape \[2, 5\], got \[2, 4\]"):
+        k.matvec(ab, x[:, :4], np.empty((2, 5)), 1)
     with pytest.raises(ValueError, match="band"):
         k.gauss_newton(np.ones((2, 6, 1, 2, 3)), np.ones((2, 6, 1)), 0, np.zeros((2, 15, 3)), 1)
+    with pytest.raises(ValueError, match=r"low_rank\[1\] must be \[N, r\] with N = 5"):
+        k.trust_region_steps(ab, x, np.ones(2), 0.0, 0.1, 30, [None, np.ones((4, 1))], np.empty((2, 5)), np.empty(2),
+                             np.empty(2), 1)
     with pytest.raises(ValueError, match="low_rank"):
         k.trust_region_steps(ab, x, np.ones(2), 0.0, 0.1, 30, [None], np.empty((2, 5)), np.empty(2), np.empty(2), 1)
     with pytest.raises(ValueError, match="threads must be a positive integer"):

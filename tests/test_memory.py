@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import os
+import platform
 import subprocess
 import sys
 
@@ -40,14 +41,16 @@ def faults_and_ms(**env: str) -> tuple[float, float]:
     return float(faults), float(ms)
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
 def test_backward_reuses_its_memory():
-    """With the default, a B = 16, T = 225 backward faults in almost no page (≈ 4 500 without: its 3 MB arrays)."""
+    """With the default, a B = 16, T = 225 backward faults in almost no page (≈ 4 300 without: its 3 MB arrays)."""
     (kept, _), (returned, _) = faults_and_ms(), faults_and_ms(BANDPREC_KEEP_MEMORY="0")
     assert kept < 300 < 1000 < returned, (kept, returned)
 
 
 def test_can_be_turned_off(monkeypatch):
+    if platform.libc_ver()[0] == "glibc":
+        assert memory.keep_freed_memory() is True
     monkeypatch.setenv("BANDPREC_KEEP_MEMORY", "0")
     assert memory.keep_freed_memory() is False
 

@@ -95,7 +95,9 @@ def gauss_newton(stencils: Sequence[Stencil], n: int, *, threads: int | None = N
 
     S is the widest stencil; each stencil is (blocks, weights, first); blocks and weights may be broadcast
     views. Compiled (:func:`bandprec.kernels.compiled_band`): ``threads`` threads over the batch, rows
-    of zero weight skipped. Python reference: torch's batched products on one thread (:func:`_one_torch_thread`).
+    of zero weight skipped (so a non-finite block of weight 0 adds nothing, where the reference gives NaN; the
+    layer refuses non-finite knots before). Python reference: torch's batched products on one thread
+    (:func:`_one_torch_thread`).
     """
     compiled = kernels.compiled_band()
     if compiled is None:

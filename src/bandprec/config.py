@@ -29,8 +29,8 @@ __all__ = ["TrainConfig", "build_layer", "load_config", "resolve_config"]
 
 
 def _default_workers() -> int:
-    """0 where the compiled kernels run (their threads use the cores already: a catching step took 48 ms
-    against 58 ms with one helper, docs/benchmarks.md); else one helper process on ≥ 2 cores."""
+    """0 where the compiled kernels are built (their threads use the cores already: catching trained at 17.16
+    steps/s against 16.54 with one helper, docs/training.md); else one helper process on ≥ 2 cores."""
     if kernels.mode() != "python" and kernels.available():
         return 0
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

@@ -186,6 +186,10 @@ class Kinematics:
         frames = [{"R": t(f.rotation), "p": t(f.translation)} for f in self._frames]
         return {"joints": joints, "frames": frames, "eye": t(np.eye(3))}
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without its compiled kernel (a C++ object; made again on first use)."""
+        return {**self.__dict__, "_kernel": None}
+
     def _compiled(self, q: Tensor) -> object | None:
         """The compiled kernel for ``q`` (float64 on the CPU), or None for the torch path (see the module docstring)."""
         wanted = kernels.mode()

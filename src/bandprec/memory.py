@@ -4,10 +4,10 @@ A backward allocates and frees a few dozen arrays of 0.1–3 MB (the knot Jacobi
 the step check's copies). glibc hands such memory back to the OS on every free, so each call faults
 it in again: ≈ 4 300 page faults per B = 16, T = 225 UR10 forward + backward, 43 ms against 28 ms
 without them on the development machine (docs/layer.md, "Memory"; ``python tests/test_memory.py``).
-:func:`keep_freed_memory` raises glibc's thresholds (``mallopt``):
-allocations up to 32 MB come from the heap (glibc's own dynamic limit) and up to 256 MB of freed
-heap is kept. It is called when bandprec is imported, unless ``BANDPREC_KEEP_MEMORY=0``; elsewhere
-than glibc it does nothing.
+:func:`keep_freed_memory` raises glibc's thresholds (``mallopt``): allocations up to 32 MB come
+from the heap (glibc's own dynamic limit) and up to 256 MB of freed heap is kept per malloc arena
+(threads may have arenas of their own). It is called when bandprec is imported, unless
+``BANDPREC_KEEP_MEMORY=0``; elsewhere than glibc it does nothing.
 """
 
 from __future__ import annotations

@@ -284,3 +284,21 @@ def test_mount_clearance_penalises_frames_near_the_pedestal_only():
         if expect_positive:
             value.backward()
             assert traj.grad.abs().sum() > 0
+
+
+def test_mount_clearance_sums_over_knots_and_frames():
+    """Several frames at once (one placement call) give the sum of the frames one at a time, values and gradients."""
+    task = Catching(knots=5)
+    kin, base = task.kinematics, task.scene.base_position
+    frames = [kin.frame_id(f) for f in ("wrist_1_link", "forearm_link", "wrist_2_link", "wrist_1_link")]
+    rng = np.random.default_rng(0)
+    q0 = torch.tensor([0.0, 1.4, 0.5, 0.0, 0.0, 0.0], dtype=torch.float64) + torch.from_numpy(rng.normal(0, 0.3, (3, 5, 6)))
+    together = q0.clone().requires_grad_()
+    value = L.mount_clearance(kin, frames, together, base, 0.6, 0.4)
+    value.sum().backward()
+    apart = q0.clone().requires_grad_()
+    summed = sum(L.mount_clearance(kin, [f], apart, base, 0.6, 0.4) for f in frames)
+    summed.sum().backward()
+    assert value.shape == (3,) and (value > 0).any()
+    torch.testing.assert_close(value, summed, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(together.grad, apart.grad, rtol=1e-12, atol=1e-15)

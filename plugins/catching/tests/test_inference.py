@@ -67,7 +67,22 @@ def test_a_changed_model_is_snapshotted_again():
     third = FrozenModel.of(model)
     assert third is not second
     model.trajectory.l1.weight = torch.nn.Parameter(torch.zeros_like(model.trajectory.l1.weight))  # replaced
-    assert FrozenModel.of(model) is not third
+    fourth = FrozenModel.of(model)
+    assert fourth is not third
+    model.trajectory.l6 = torch.nn.Linear(150, model.trajectory.l6.out_features, dtype=torch.float64)  # a new submodule
+    fifth = FrozenModel.of(model)
+    assert fifth is not fourth
+    close(fifth.trajectory(fifth.timing(throws)), model(torch.from_numpy(throws)).q.detach().numpy())
+    model.trajectory.act.negative_slope = 0.2  # a setting
+    assert FrozenModel.of(model) is not fifth
+    model.fixed_catch_time = True
+    sixth = FrozenModel.of(model)
+    assert sixth.fixed_catch_time
+    with torch.no_grad():
+        model.q0.data.add_(0.1)  # through .data: no version counter sees it
+    assert FrozenModel.of(model) is sixth
+    FrozenModel.forget(model)
+    close(FrozenModel.of(model).q0, model.q0.detach().numpy())
 
 
 @pytest.mark.parametrize("method", ["kinematic", "none"])

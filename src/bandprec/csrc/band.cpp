@@ -92,7 +92,7 @@ struct Stencil {
 
 // ab[b] += sum_t F_t^T diag(w_t) F_t (eq. 14), F_t the slots of row t whose knots t + first + s lie in 0..n-1.
 void gauss_newton(Strided blocks, Strided weights, int first, py::array ab, int threads) {
-  if (ab.ndim() != 3) throw py::value_error("ab must be [B, n*d, u+1]");
+  if (ab.ndim() != 3 || ab.shape(2) < 1) throw py::value_error("ab must be [B, n*d, u+1] with u + 1 >= 1");
   const py::ssize_t batch = ab.shape(0), size = ab.shape(1), u1 = ab.shape(2);
   const Stencil st(blocks, weights, first, batch, blocks.ndim() == 5 ? blocks.shape(4) : 0);
   const py::ssize_t d = st.d, m = st.m, slots = st.slots;
@@ -173,7 +173,7 @@ struct Bands {
   py::ssize_t batch, size, u1;
 
   explicit Bands(const Array& ab) {
-    if (ab.ndim() != 3) throw py::value_error("ab must be [B, N, u+1]");
+    if (ab.ndim() != 3 || ab.shape(2) < 1) throw py::value_error("ab must be [B, N, u+1] with u + 1 >= 1");
     data = ab.data();
     batch = ab.shape(0);
     size = ab.shape(1);
@@ -187,6 +187,7 @@ void matvec(Array ab, Array x, py::array out, int threads) {
   check_shape(x, {h.batch, h.size}, "x");
   double* y = output(out, {h.batch, h.size}, "out");
   const double* px = x.data();
+  if (y < px + h.batch * h.size && px < y + h.batch * h.size) throw py::value_error("out must not overlap x");
   parallel_for(h.batch, threads, [&](py::ssize_t, py::ssize_t begin, py::ssize_t end) {
     for (py::ssize_t b = begin; b < end; ++b) band_matvec(h[b], h.size, h.u1, px + b * h.size, y + b * h.size);
   });
@@ -197,8 +198,9 @@ void solve(Array ab, Array rhs, double damping, py::array out, py::array info, i
   const Bands h(ab);
   check_shape(rhs, {h.batch, h.size}, "rhs");
   double* x = output(out, {h.batch, h.size}, "out");
-  if (!py::isinstance<py::array_t<int32_t>>(info) || !info.writeable() || info.ndim() != 1 || info.shape(0) != h.batch)
-    throw py::value_error("info must be a writeable int32 array [B]");
+  if (!py::isinstance<py::array_t<int32_t>>(info) || !info.writeable() || !(info.flags() & py::array::c_style) ||
+      info.ndim() != 1 || info.shape(0) != h.batch)
+    throw py::value_error("info must be a writeable C-contiguous int32 array [B]");
   auto* flags = static_cast<int32_t*>(info.mutable_data());
   const Lapack& la = lapack();
   const double* prhs = rhs.data();
@@ -230,7 +232,8 @@ double dot(const double* a, const double* b, py::ssize_t n) {
 class System {
  public:
   System(const double* band, py::ssize_t size, py::ssize_t u1, const Eigen::MatrixXd* u, const Lapack& la)
-      : band_(band), size_(size), u1_(u1), u_(u), la_(la), factor_(size * u1), scratch_(size), scratch2_(size) {
+      : band_(band), size_(size), u1_(u1), u_(u), la_(la), factor_(size * u1), trial_(size * u1), scratch_(size),
+        scratch2_(size) {
     double diag = 0.0, off = 0.0;
     for (py::ssize_t j = 0; j < size; ++j) {
       diag += band[j * u1] * band[j * u1];
@@ -242,19 +245,24 @@ class System {
 
   double norm_bound;
 
+  // A failed factorization keeps the last good one (and its damping), as the Python reference does.
   bool factor(double damping) {
-    std::memcpy(factor_.data(), band_, sizeof(double) * factor_.size());
-    for (py::ssize_t j = 0; j < size_; ++j) factor_[j * u1_] += damping;
+    std::memcpy(trial_.data(), band_, sizeof(double) * trial_.size());
+    for (py::ssize_t j = 0; j < size_; ++j) trial_[j * u1_] += damping;
     char uplo = 'L';
     int n = static_cast<int>(size_), kd = static_cast<int>(u1_ - 1), ldab = static_cast<int>(u1_), info = 0;
-    la_.dpbtrf(&uplo, &n, &kd, factor_.data(), &ldab, &info);
+    la_.dpbtrf(&uplo, &n, &kd, trial_.data(), &ldab, &info);
     if (info != 0) return false;
+    factor_.swap(trial_);
     damping_ = damping;
     if (u_ != nullptr) {  // (K + U U^T)^-1 = K^-1 - K^-1 U (I + U^T K^-1 U)^-1 U^T K^-1, K = H + lambda I
       z_ = *u_;
       band_solve(z_.data(), static_cast<int>(z_.cols()));
       Eigen::MatrixXd small = Eigen::MatrixXd::Identity(u_->cols(), u_->cols()) + u_->transpose() * z_;
       llt_.compute(0.5 * (small + small.transpose()));
+      if (llt_.info() != Eigen::Success)
+        throw std::invalid_argument("the low-rank curvature's Woodbury matrix I + U^T (H + lambda I)^-1 U is not positive "
+                                    "definite (non-finite entries?)");
     }
     return true;
   }
@@ -286,7 +294,7 @@ class System {
   py::ssize_t size_, u1_;
   const Eigen::MatrixXd* u_;
   const Lapack& la_;
-  std::vector<double> factor_, scratch_, scratch2_;
+  std::vector<double> factor_, trial_, scratch_, scratch2_;
   double damping_ = 0.0;
   Eigen::MatrixXd z_;
   Eigen::LLT<Eigen::MatrixXd> llt_;
@@ -367,7 +375,8 @@ void trust_region_steps(Array ab, Array rhs, Array radius, double min_damping, d
   for (py::ssize_t b = 0; b < h.batch; ++b) {
     if (low_rank[b].is_none()) continue;
     Array u = low_rank[b].cast<Array>();
-    if (u.ndim() != 2 || u.shape(0) != h.size) throw py::value_error("low_rank[b] must be [N, r]");
+    if (u.ndim() != 2 || u.shape(0) != h.size)
+      throw py::value_error("low_rank[" + std::to_string(b) + "] must be [N, r] with N = " + std::to_string(h.size));
     if (u.shape(1) == 0) continue;
     us[b] = Eigen::Map<const RowMatrix>(u.data(), u.shape(0), u.shape(1));
   }

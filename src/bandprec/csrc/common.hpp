@@ -44,9 +44,10 @@ inline void check_shape(const py::array& a, std::vector<py::ssize_t> shape, cons
   bool ok = a.ndim() == static_cast<py::ssize_t>(shape.size());
   for (size_t k = 0; ok && k < shape.size(); ++k) ok = a.shape(k) == shape[k];
   if (!ok) {
-    std::string want = "[";
+    std::string want = "[", got = "[";
     for (size_t k = 0; k < shape.size(); ++k) want += (k ? ", " : "") + std::to_string(shape[k]);
-    throw py::value_error(std::string(name) + " must have shape " + want + "]");
+    for (py::ssize_t k = 0; k < a.ndim(); ++k) got += (k ? ", " : "") + std::to_string(a.shape(k));
+    throw py::value_error(std::string(name) + " must have shape " + want + "], got " + got + "]");
   }
 }
 
@@ -124,9 +125,15 @@ void parallel_for(py::ssize_t n, int threads, Share share, py::ssize_t grain = 0
   {
     py::gil_scoped_release release;
     std::vector<std::thread> pool;
-    pool.reserve(workers - 1);
-    for (py::ssize_t w = 1; w < workers; ++w) pool.emplace_back(guarded, w);
+    py::ssize_t started = 1;
+    try {
+      pool.reserve(workers - 1);
+      for (; started < workers; ++started) pool.emplace_back(guarded, started);
+    } catch (...) {  // the OS refused a thread: the calling thread takes the shares that found none
+    }
     guarded(0);
+    if (grain <= 0)
+      for (py::ssize_t w = started; w < workers; ++w) guarded(w);
     for (auto& t : pool) t.join();
   }
   for (auto& e : errors)

@@ -2,10 +2,12 @@
 on a snapshot of its weights (Sec. 5.3, eq. 25).
 
 One throw through the two networks is some fifty small torch calls, whose overhead is most of a
-planning call; the same arithmetic in NumPy is a few dozen microseconds (docs/benchmarks.md).
-:meth:`FrozenModel.of` keeps one snapshot per model and takes a new one when any of the model's
-tensors has changed since (replaced, or written in place: its ``_version`` counter), so a model
-trained further or loaded anew is never planned with stale weights. The tests hold it to the torch model to 1e-12.
+planning call; the same arithmetic in NumPy costs a fraction of it (docs/benchmarks.md: ``Catcher.plan``
+1.07 ms before, 0.43 ms with it). :meth:`FrozenModel.of` keeps one snapshot per model and takes a new
+one when the model has changed since: a tensor replaced or written in place (its ``_version`` counter:
+optimizer steps, ``load_state_dict``), a submodule replaced, ``fixed_catch_time`` or an activation's
+slope changed. A write through ``tensor.data`` bumps no version: call :meth:`FrozenModel.forget`
+after one. The tests hold the snapshot to the torch model to 1e-12.
 """
 
 from __future__ import annotations
@@ -77,17 +79,23 @@ class FrozenModel:
         self.q0 = model.q0.detach().numpy().copy()
         self.t_mean = float(model.t_mean)
         self.fixed_catch_time = bool(model.fixed_catch_time)
-        self._slots = _slots(model)
-        self._key = _key(self._slots)
+        self._modules = list(model.modules())
+        self._slots = _slots(self._modules)
+        self._key = _key(model, self._modules, self._slots)
 
     @staticmethod
     def of(model: CatchingModel) -> FrozenModel:
         """The model's snapshot, taken anew if any of its tensors changed since the last one."""
         frozen = model.__dict__.get("_frozen_numpy")
-        if frozen is None or frozen._key != _key(frozen._slots):
+        if frozen is None or frozen._key != _key(model, frozen._modules, frozen._slots):
             frozen = FrozenModel(model)
             model.__dict__["_frozen_numpy"] = frozen
         return frozen
+
+    @staticmethod
+    def forget(model: CatchingModel) -> None:
+        """Drop the model's snapshot (after a write that no version counter sees, such as ``p.data.copy_(...)``)."""
+        model.__dict__.pop("_frozen_numpy", None)
 
     def timing(self, throws: np.ndarray) -> dict[str, np.ndarray]:
         """:meth:`CatchingModel.timing` in NumPy: t_catch, t_base, p_catch, v_catch, ok, input_z ``[B, ...]``.
@@ -125,12 +133,15 @@ class FrozenModel:
         return self.q0 + l6(h).reshape(-1, self.knots, self.dof)
 
 
-def _slots(model: nn.Module) -> list[tuple[dict, str]]:
-    """Where each parameter and buffer of ``model`` lives: (its module's ``_parameters`` or ``_buffers``, name)."""
-    return [(table, name) for module in model.modules() for table in (module._parameters, module._buffers) for name in table]
+def _slots(modules: list[nn.Module]) -> list[tuple[dict, str]]:
+    """Where each parameter and buffer lives: (its module's ``_parameters`` or ``_buffers``, name)."""
+    return [(table, name) for module in modules for table in (module._parameters, module._buffers) for name in table]
 
 
-def _key(slots: list[tuple[dict, str]]) -> tuple:
-    """What changes when a parameter or buffer is written in place or replaced: (identity, storage, version) of each
-    (a few dictionary lookups, not a walk over the modules)."""
-    return tuple((id(t), t.data_ptr(), t._version) for t in (table[name] for table, name in slots) if t is not None)
+def _key(model: nn.Module, modules: list[nn.Module], slots: list[tuple[dict, str]]) -> tuple:
+    """What changes when the model does (:meth:`FrozenModel.of`): each tensor's (identity, storage, version), each
+    recorded module's children, the activations' slopes and ``fixed_catch_time`` (lookups, not a walk of the modules)."""
+    tensors = tuple((id(t), t.data_ptr(), t._version) for t in (table[name] for table, name in slots) if t is not None)
+    children = tuple(id(child) for module in modules for child in module._modules.values())
+    slopes = tuple(module.negative_slope for module in modules if type(module) is nn.LeakyReLU)
+    return tensors, children, slopes, model.__dict__.get("fixed_catch_time")

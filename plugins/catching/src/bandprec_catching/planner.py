@@ -184,6 +184,8 @@ class Catcher:
                     {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sub.items()},
                 )
                 q[served], error[served] = x.q.numpy(), x.extras["catch_error"].numpy()
+                for name, out in (("t_catch", t_catch), ("p_catch", p_catch), ("v_catch", v_catch)):
+                    out[served] = x.extras[name].numpy()  # the model's own (a subclass may adjust them)
                 if refined is not None:
                     refined[served] = x.extras["refined"].numpy()
         with np.errstate(invalid="ignore"):
