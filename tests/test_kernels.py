@@ -82,27 +82,26 @@ def test_layer_gradients_agree_on_both_paths(monkeypatch, name):
     assert_close(*both_paths(monkeypatch, robot, run))
 
 
-def _kernel_calls() -> dict[str, object]:
-    """One call of ≈ 0.1–0.3 s of each kind of compiled kernel (dynamics, band assembly, task kinematics)."""
+def _kernel_call(kind: str):
+    """One call of ≈ 0.1–0.3 s of a kind of compiled kernel (dynamics, band assembly, task kinematics)."""
     robot = ROBOTS["ur10"]
-    k = kernels.kernel(robot)
     rng = np.random.default_rng(0)
     n = 40_000
     q, v, a = (rng.standard_normal((n, 6)) for _ in range(3))
-    blocks, weights = rng.standard_normal((40, 2000, 6, 3, 6)), rng.uniform(0, 1, (40, 2000, 6))
+    if kind == "dynamics":
+        k = kernels.kernel(robot)
+        return lambda: k.rnea_derivatives(q, v, a, np.empty((n, 3, 6, 6)), 1)
+    if kind == "band":
+        blocks, weights = rng.standard_normal((40, 2000, 6, 3, 6)), rng.uniform(0, 1, (40, 2000, 6))
+        return lambda: kernels.compiled_band().gauss_newton(blocks, weights, -2, np.zeros((40, 1999 * 6, 18)), 1)
     kin = bandprec.Kinematics(robot)._compiled(torch.zeros(1, 6, dtype=torch.float64))
-    return {
-        "dynamics": lambda: k.rnea_derivatives(q, v, a, np.empty((n, 3, 6, 6)), 1),
-        "band": lambda: kernels.compiled_band().gauss_newton(blocks, weights, -2, np.zeros((40, 1999 * 6, 18)), 1),
-        "kinematics": lambda: kin.placement(q, [0, 1, 2], np.empty((n, 3, 3)), np.empty((n, 3, 3, 3)),
-                                            np.empty((n, 3, 6, 6)), 1),
-    }
+    return lambda: kin.placement(q, [0, 1, 2], np.empty((n, 3, 3)), np.empty((n, 3, 3, 3)), np.empty((n, 3, 6, 6)), 1)
 
 
 @pytest.mark.parametrize("kind", ["dynamics", "band", "kinematics"])
 def test_kernel_releases_the_gil(kind):
     """Two Python threads in a kernel at once: their calls overlap in time (the GIL is released inside)."""
-    call_kernel = _kernel_calls()[kind]
+    call_kernel = _kernel_call(kind)
     spans: list[tuple[float, float]] = []
 
     def call() -> None:

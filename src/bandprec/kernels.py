@@ -27,8 +27,8 @@ import pinocchio as pin  # loads libpinocchio_default, which the extension links
 from .robot import Robot
 
 __all__ = [
-    "JOINT_TYPES", "KernelError", "available", "compiled_band", "default_threads", "kernel", "mode", "threads",
-    "use_compiled", "why_unavailable",
+    "CHECK_TOLERANCE", "JOINT_TYPES", "KernelError", "available", "compiled_band", "default_threads", "disagreement",
+    "kernel", "mode", "threads", "use_compiled", "why_unavailable",
 ]
 
 try:
@@ -142,10 +142,17 @@ def _check(k: object, robot: Robot) -> str | None:
         want_tau = pin.rnea(model, data, q[i], v[i], a[i])
         want = np.stack([np.array(x) for x in pin.computeRNEADerivatives(model, data, q[i], v[i], a[i])])
         for got, ref in ((tau[i], want_tau), (der[i], want)):
-            scale = max(1.0, float(np.max(np.abs(ref))))
-            if not np.max(np.abs(got - ref)) <= CHECK_TOLERANCE * scale:
-                return f"the compiled kernel disagrees with Pinocchio's Python bindings by {np.max(np.abs(got - ref)):.3g}"
+            error = disagreement(got, ref)
+            if error is not None:
+                return f"the compiled kernel disagrees with Pinocchio's Python bindings by {error:.3g}"
     return None
+
+
+def disagreement(got: np.ndarray, ref: np.ndarray) -> float | None:
+    """The largest difference of a kernel's ``got`` from Pinocchio's ``ref`` where it exceeds
+    :data:`CHECK_TOLERANCE` of their scale (NaN included), else None (the kernels' self-checks)."""
+    error = float(np.max(np.abs(got - ref)))
+    return None if error <= CHECK_TOLERANCE * max(1.0, float(np.max(np.abs(ref)))) else error
 
 
 def kernel(robot: Robot) -> object | None:

@@ -58,10 +58,9 @@ def _check(k: object, model: pin.Model, frames: list[tuple[int, np.ndarray, np.n
             want_j = pin.getFrameJacobian(model, data, parent, placement, pin.LOCAL_WORLD_ALIGNED)
             want_v = want_j @ v[i]
             for got, ref in ((p[i], oMf.translation), (R[i], oMf.rotation), (J[i], want_j), (twist[i], want_v)):
-                scale = max(1.0, float(np.max(np.abs(ref))))
-                if not np.max(np.abs(got - ref)) <= kernels.CHECK_TOLERANCE * scale:
-                    return (f"the compiled kinematics disagree with Pinocchio's Python bindings by "
-                            f"{np.max(np.abs(got - ref)):.3g} at frame {fid}")
+                error = kernels.disagreement(got, np.asarray(ref))
+                if error is not None:
+                    return f"the compiled kinematics disagree with Pinocchio's Python bindings by {error:.3g} at frame {fid}"
     return None
 
 
