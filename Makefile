@@ -10,8 +10,8 @@ PLUGINS := $(wildcard plugins/*/pyproject.toml)
 all: test
 
 # torch==2.13.0 first: the CPU build that lies on this machine (an unpinned torch pulls a CUDA build).
-# pip install -e . also compiles bandprec._kernels (setup.py; a C++ compiler and PyPI's libpinocchio headers).
-$(STAMP): pyproject.toml setup.py $(wildcard src/bandprec/csrc/*) $(PLUGINS)
+# pip install -e . also compiles bandprec._native._kernels (setup.py; a C++ compiler and PyPI's libpinocchio headers).
+$(STAMP): pyproject.toml setup.py $(wildcard src/bandprec/_native/csrc/*) $(PLUGINS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0

@@ -1,10 +1,10 @@
-"""Build of the compiled kernels ``bandprec._kernels`` (the rest of the package is in pyproject.toml).
+"""Build of the compiled kernels ``bandprec._native._kernels`` (the rest of the package is in pyproject.toml).
 
 The extension links the pin wheel's own ``libpinocchio_default``: headers and libraries come from
 the ``cmeel.prefix`` folders of the build environment (the packages ``libpinocchio``, ``cmeel-eigen``
 and ``cmeel-boost`` of ``[build-system]``), and its run path points into the ``cmeel.prefix/lib`` of
 the environment it is installed in. The build is optional: where it fails (no C++ compiler, say)
-bandprec installs without it and runs its Python reference path (``bandprec.kernels.why_unavailable``).
+bandprec installs without it and runs its Python reference path (``bandprec._native.kernels.why_unavailable``).
 """
 
 from __future__ import annotations
@@ -32,13 +32,15 @@ def _find(relative: str) -> Path:
     for prefix in _prefixes():
         if (prefix / relative).exists():
             return prefix
-    raise RuntimeError(f"bandprec._kernels: no cmeel.prefix on sys.path holds {relative} (see [build-system] in pyproject.toml)")
+    raise RuntimeError(
+        f"bandprec._native._kernels: no cmeel.prefix on sys.path holds {relative} (see [build-system] in pyproject.toml)"
+    )
 
 
 def _run_paths() -> list[str]:
     """Where the installed extension finds libpinocchio_default: beside it, and in the target environment."""
     target = str(Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "lib")
-    return ["$ORIGIN/../cmeel.prefix/lib", *([target] if "$" not in target else [])]
+    return ["$ORIGIN/../../cmeel.prefix/lib", *([target] if "$" not in target else [])]
 
 
 def _extension() -> Extension:
@@ -48,9 +50,9 @@ def _extension() -> Extension:
     eigen = _find("include/eigen3/Eigen/Core")
     lib = pinocchio / "lib"
     return Extension(
-        "bandprec._kernels",
-        sources=sorted(str(p) for p in Path("src/bandprec/csrc").glob("*.cpp")),
-        depends=sorted(str(p) for p in Path("src/bandprec/csrc").glob("*.hpp")),
+        "bandprec._native._kernels",
+        sources=sorted(str(p) for p in Path("src/bandprec/_native/csrc").glob("*.cpp")),
+        depends=sorted(str(p) for p in Path("src/bandprec/_native/csrc").glob("*.hpp")),
         include_dirs=[pybind11.get_include(), str(pinocchio / "include"), str(eigen / "include" / "eigen3")],
         library_dirs=[str(lib)],
         libraries=["pinocchio_default"],
@@ -65,9 +67,9 @@ def _extension() -> Extension:
             ("NDEBUG", None),
         ],
         extra_compile_args=["-std=c++17", "-O3", "-g0", "-fvisibility=hidden", "-Wno-deprecated-declarations"],
-        # installed: site-packages/bandprec/_kernels*.so beside site-packages/cmeel.prefix/lib; in place (an
+        # installed: site-packages/bandprec/_native/_kernels*.so beside site-packages/cmeel.prefix/lib; in place (an
         # editable install) the target environment's (an isolated build keeps its sys.prefix); and in any case
-        # bandprec.kernels imports pinocchio first, which has loaded the library already
+        # bandprec._native.kernels imports pinocchio first, which has loaded the library already
         extra_link_args=[*(f"-Wl,-rpath,{path}" for path in _run_paths()), "-pthread"],
         language="c++",
         optional=os.environ.get("BANDPREC_REQUIRE_KERNELS") != "1",

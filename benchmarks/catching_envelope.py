@@ -27,10 +27,10 @@ import torch
 from bandprec_catching import envelope as env
 from bandprec_catching import simulation as sim
 from bandprec_catching.ball import sample_throws
-from bandprec_catching.pictures import animate
-from bandprec_catching.planner import Catcher, Plan
+from bandprec_catching.pictures.figures import animate
+from bandprec_catching.plan.planner import Catcher, Plan
 
-from bandprec.plots import pyplot, save_figure
+from bandprec.training.plots import pyplot, save_figure
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import heading, publish  # noqa: E402

@@ -22,10 +22,10 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import sys  # noqa: E402
 
 from bandprec_catching import Catching, evaluation  # noqa: E402
-from bandprec_catching.planner import Catcher  # noqa: E402
+from bandprec_catching.plan.planner import Catcher  # noqa: E402
 from bandprec_catching.task import START  # noqa: E402
 
-from bandprec.rundir import RunDir  # noqa: E402
+from bandprec.training.rundir import RunDir  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402
@@ -146,7 +146,7 @@ back 1 s (Sec. 5.4). Evaluation took {elapsed:.0f} s for this model ({', '.join(
 {rows}
 
 The paper's refinement (Sec. 5.5) asks the network again, for the catch position
-2p_catch − f(q(t_catch)). Ours (`bandprec_catching.refinement`, the planner's default) moves
+2p_catch − f(q(t_catch)). Ours (`bandprec_catching.plan.refinement`, the planner's default) moves
 the catch configuration by the smallest joint step that puts the ball centre f(q) exactly on
 p_catch and keeps the bat axis, and ramps the step in from the start with a quintic (the
 start stays at rest, the tail after the catch is shifted rigidly). Collisions are checked on

@@ -29,9 +29,9 @@ import torch  # noqa: E402
 from bandprec_catching import Catching, SceneConfig, sample_throws  # noqa: E402
 from bandprec_catching import simulation as sim  # noqa: E402
 from bandprec_catching.evaluation import catch_error  # noqa: E402
-from bandprec_catching.planner import Catcher, Plan  # noqa: E402
+from bandprec_catching.plan.planner import Catcher, Plan  # noqa: E402
 
-from bandprec.plots import pyplot, save_figure  # noqa: E402
+from bandprec.training.plots import pyplot, save_figure  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import write_section  # noqa: E402
@@ -46,7 +46,7 @@ METHODS = ("none", "network", "kinematic")  # no refinement, the paper's, ours (
 def bat_speeds(catcher: Catcher, plan: Plan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """At each planned catch: the ball's speed, the bat's speed along the ball's velocity, and the most
     any joint velocity within the limits could give there (Σ_j |u·J_j| q̇*_j, u the ball's direction)."""
-    from bandprec.robots import UR10_MAX_VELOCITY
+    from bandprec.model.robots import UR10_MAX_VELOCITY
 
     k = np.clip(np.floor(plan.t_catch / plan.dt).astype(int), 1, plan.q.shape[1] - 1)  # the interval of t_catch
     rows = np.arange(len(k))

@@ -3,7 +3,7 @@ r"""The "timing" section of docs/results.md: planning time per ball, with each r
     .venv/bin/python benchmarks/catching_timing.py [MODEL] [--repeats 1000] [--out docs/results.md]
 
 Run it on an idle machine: one ball at a time (the median of ``--repeats`` planning calls,
-``refine`` of ``bandprec_catching.refinement`` and the whole ``Catcher.plan``) and batches
+``refine`` of ``bandprec_catching.plan.refinement`` and the whole ``Catcher.plan``) and batches
 of 256 and 1000 throws (per ball), for our refinement, the paper's and none.
 """
 
@@ -59,7 +59,7 @@ Regenerate (on an idle machine) with
 Milliseconds per ball on {platform.machine()} ({os.cpu_count()} cores; single balls run on one
 thread): one ball at a time, the median of {args.repeats} calls of `refine` (the networks in torch and the
 refinement) and of the whole `Catcher.plan` (with the input checks; with our refinement or none it runs
-the networks in NumPy, `bandprec_catching.inference`),
+the networks in NumPy, `bandprec_catching.plan.inference`),
 and batches of 256 and 1000 throws through `Catcher.plan`. The model: {args.model or "the shipped one"}.
 The paper: ≈ 2 ms per ball with its refinement (TensorFlow, a notebook CPU).
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import csv
 
-from bandprec.rundir import RunDir
+from bandprec.training.rundir import RunDir
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from bandprec_catching import sample_throws
 from bandprec_catching import simulation as sim_
-from bandprec_catching.planner import Catcher, Plan
+from bandprec_catching.plan.planner import Catcher, Plan
 from bandprec_catching.scene import SceneConfig
 
 __all__ = ["features", "main", "off_axis"]

@@ -14,8 +14,8 @@ import argparse
 import numpy as np
 import torch
 
-from bandprec.rundir import RunDir, load_checkpoint, load_run
-from bandprec.train import build_layer
+from bandprec.training.rundir import RunDir, load_checkpoint, load_run
+from bandprec.training.train import build_layer
 
 
 def norms(run_dir: str, batches: int) -> tuple[float, np.ndarray]:

@@ -4,7 +4,7 @@
 
 The floor is the loop of B·(T+1) ``pinocchio.computeRNEADerivatives`` calls from Python
 on the layer's own states, with no copies: what any Python-side use of Pinocchio's
-analytic derivatives pays at least. Every case runs on both paths of :mod:`bandprec.dynamics`:
+analytic derivatives pays at least. Every case runs on both paths of :mod:`bandprec.model.dynamics`:
 the compiled kernels (the default where built) and the Python reference
 (``BANDPREC_KERNELS=python``). All timings are medians of interleaved repeats in one
 process, so that the ratios compare like with like on a noisy machine. The script imports
@@ -26,7 +26,7 @@ import torch
 import bandprec
 from bandprec import ResidualContext, band, dynamics, kernels, robots
 from bandprec import backward as backward_module
-from bandprec.backward import Backward
+from bandprec.layer.backward import Backward
 
 from _timing import interleaved, on_path  # isort: skip (benchmarks/)
 
@@ -103,7 +103,7 @@ def main() -> None:
           f"torch {torch.__version__}, pinocchio {pin.__version__}, {torch.get_num_threads()} torch threads, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
     print(f"compiled kernels: {'built' if kernels.available() else kernels.why_unavailable()}; "
-          f"{bandprec.dynamics.default_threads()} kernel threads (BANDPREC_THREADS={os.environ.get('BANDPREC_THREADS')})")
+          f"{bandprec.model.dynamics.default_threads()} kernel threads (BANDPREC_THREADS={os.environ.get('BANDPREC_THREADS')})")
     print(f"{'case':58s} {'median ms':>10s} {'× floor':>8s}")
     for name, ms in med.items():
         print(f"{name:58s} {ms:10.2f} {ms / med['floor']:8.2f}")

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from bandprec_catching import evaluation
-from bandprec_catching.planner import Catcher
+from bandprec_catching.plan.planner import Catcher
 
 import bandprec
 

@@ -27,9 +27,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from bandprec import train as trainer  # noqa: E402
-from bandprec.config import resolve_config  # noqa: E402
-from bandprec.rundir import RunDir  # noqa: E402
-from bandprec.train import train  # noqa: E402
+from bandprec.training.config import resolve_config  # noqa: E402
+from bandprec.training.rundir import RunDir  # noqa: E402
+from bandprec.training.train import train  # noqa: E402
 
 BLOWUP_FACTOR = trainer.BLOWUP_FACTOR
 

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 import bandprec
-from bandprec.rundir import load_run
+from bandprec.training.rundir import load_run
 
 
 def main() -> None:
@@ -24,7 +24,7 @@ def main() -> None:
             traj = model(x)
             position, _ = task.kinematics.placement(traj.q[:, task.reach_knot - 1], task.frame)
         error = (position - x[:, :3]).norm(dim=-1).numpy() * 1e3
-        torque, _ = bandprec.metrics.limit_ratios(task.robot, task.dt, traj.q, traj.q_start)
+        torque, _ = bandprec.tasks.metrics.limit_ratios(task.robot, task.dt, traj.q, traj.q_start)
         box = x[:, :3].numpy()
         faces = (np.isclose(box, task.low.numpy()) | np.isclose(box, task.high.numpy())).sum(1)
         cells = [f"{k} faces: {error[faces == k].mean():.2f} mm (n = {(faces == k).sum()})" for k in range(4)]

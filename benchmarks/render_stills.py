@@ -4,7 +4,7 @@ r"""Stills of the HTML replay for the docs: docs/img/replay_catch.png (caught) a
 
 Plans the README's example throw with the shipped model (or ``--model``), simulates it in
 MuJoCo at the default contact (restitution 0.3: caught) and with a lively ball (restitution
-0.7: it bounces out of the bat), writes the two replays (``bandprec_catching.replay``) and
+0.7: it bounces out of the bat), writes the two replays (``bandprec_catching.pictures.replay``) and
 screenshots each with headless Chromium (``bandprec.viewer.screenshot``; Debian:
 ``apt-get install chromium``): the caught ball just after the catch, the lost one a quarter
 of a second after it left the bat. The HTML files (about 5 MB each) go to ``--html-dir``
@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 from bandprec_catching import replay
-from bandprec_catching.planner import Catcher
-from bandprec_catching.simulation import ContactConfig, simulate
+from bandprec_catching.physics.simulation import ContactConfig, simulate
+from bandprec_catching.plan.planner import Catcher
 from PIL import Image
 
 from bandprec import viewer

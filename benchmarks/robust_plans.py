@@ -24,8 +24,8 @@ from bandprec_catching import envelope as env
 from bandprec_catching import loss
 from bandprec_catching.ball import sample_throws
 from bandprec_catching.interpolation import at_time
-from bandprec_catching.planner import Catcher
-from bandprec_catching.refinement import kinematic_correction
+from bandprec_catching.plan.planner import Catcher
+from bandprec_catching.plan.refinement import kinematic_correction
 
 import bandprec
 

@@ -31,7 +31,7 @@ def main() -> None:
     parser.add_argument("--alpha", type=float, default=1e3)
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    robot = bandprec.robots.ur10()
+    robot = bandprec.model.robots.ur10()
     kin = bandprec.Kinematics(robot)
     q0 = torch.tensor(START, dtype=torch.float64)
     target = kin.position(q0 + torch.tensor(OFFSET, dtype=torch.float64), "tool0")[None].numpy()

@@ -22,7 +22,7 @@ from bandprec_catching import envelope as env
 from bandprec_catching import simulation as sim
 from scipy.spatial.transform import Rotation
 
-from bandprec.plots import pyplot, save_figure
+from bandprec.training.plots import pyplot, save_figure
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _sections import heading, publish  # noqa: E402

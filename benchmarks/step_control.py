@@ -40,7 +40,7 @@ class Problem:
     """One cell: a robot, T knots and a target weight α."""
 
     def __init__(self, robot_name: str, knots: int, alpha: float) -> None:
-        self.robot = getattr(bandprec.robots, robot_name)()
+        self.robot = getattr(bandprec.model.robots, robot_name)()
         start, offset, self.frame = ROBOTS[robot_name]
         self.name, self.knots, self.alpha = robot_name, knots, alpha
         self.kin = bandprec.Kinematics(self.robot)

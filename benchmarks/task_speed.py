@@ -3,11 +3,11 @@
     .venv/bin/python benchmarks/task_speed.py [MODEL] [--repeats 20] [--balls 300] [--profile]
 
 (a) One training step of the catching task at its defaults, as ``bandprec train catching`` runs it
-(``bandprec.train._train_step``: the networks, the dynamics layer, the task loss with its kinematics,
+(``bandprec.training.train._train_step``: the networks, the dynamics layer, the task loss with its kinematics,
 the backward and the optimizer step), as a ratio to the floor: the B·(T+1) = 16·226
 ``pinocchio.computeRNEADerivatives`` calls from Python on that step's states, measured in the same run.
 The task loss with its backward alone (on a fixed trajectory) is timed beside it: the part of the step
-that the task kinematics (:mod:`bandprec.kinematics_kernels`) speed up.
+that the task kinematics (:mod:`bandprec._native.kinematics_kernels`) speed up.
 (b) One ball planned with our refinement (``refine(..., "kinematic")`` and the whole ``Catcher.plan``)
 with the shipped model (or MODEL, a model file or run directory), median ms per ball.
 
@@ -31,11 +31,11 @@ import torch
 
 import pinocchio as pin  # isort: skip (after torch: the user's order)
 from bandprec import ResidualContext, kernels
-from bandprec.config import build_layer, resolve_config
-from bandprec.distributed import ranks as current_ranks
 from bandprec.errors import CheckpointError
 from bandprec.tasks import load_task
-from bandprec.train import _make_optimizer, _train_step
+from bandprec.training.config import build_layer, resolve_config
+from bandprec.training.distributed import ranks as current_ranks
+from bandprec.training.train import _make_optimizer, _train_step
 
 from _timing import interleaved, on_path  # isort: skip (benchmarks/)
 

@@ -50,7 +50,7 @@ class Toy(Task):
 
     def __init__(self, **options):
         super().__init__(**options)
-        self._robot = bandprec.robots.ur10()
+        self._robot = bandprec.model.robots.ur10()
         self.kin = bandprec.Kinematics(self._robot)
         self.last_schedule: ToySchedule | None = None
 

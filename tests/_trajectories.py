@@ -11,7 +11,7 @@ import functools
 import numpy as np
 import pinocchio as pin
 
-from bandprec.robots import ur10_urdf
+from bandprec.model.robots import ur10_urdf
 
 DT = 0.008
 D = 6

@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bandprec import band, kernels
-from bandprec.trust_region import trust_region_steps
+from bandprec.linalg.trust_region import trust_region_steps
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason="bandprec._kernels is not built")
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="bandprec._native._kernels is not built")
 
 seeds = st.integers(0, 2**32 - 1)
 

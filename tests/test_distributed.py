@@ -18,8 +18,8 @@ from _toy import Toy
 
 import bandprec
 from bandprec import train as tr
-from bandprec.distributed import Ranks
-from bandprec.sweep import expand_grid, sweep
+from bandprec.training.distributed import Ranks
+from bandprec.training.sweep import expand_grid, sweep
 
 CLI = Path(__file__).resolve().with_name("_toy_cli.py")
 

@@ -29,9 +29,9 @@ from hypothesis import strategies as st
 
 import bandprec
 from bandprec import train as tr
-from bandprec.config import TrainConfig
 from bandprec.errors import CheckpointError, CorruptFileError
-from bandprec.rundir import FORMAT, load_checkpoint, load_run, save_atomic
+from bandprec.training.config import TrainConfig
+from bandprec.training.rundir import FORMAT, load_checkpoint, load_run, save_atomic
 
 SETTINGS = settings(max_examples=examples(10), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -184,7 +184,7 @@ def test_a_run_with_a_damaged_file_is_refused_or_evaluates_the_same(toy_run, tmp
 @pytest.fixture(scope="module")
 def catching_files(tmp_path_factory) -> dict[str, Path]:
     """The shipped catching model, as shipped (no checksum) and saved with a checksum, each a copy."""
-    planner = pytest.importorskip("bandprec_catching.planner")
+    planner = pytest.importorskip("bandprec_catching.plan.planner")
     shipped = Path(planner.__file__).parent / planner.SHIPPED_MODEL
     if not shipped.is_file():
         pytest.skip("this installation ships no catching model")
@@ -196,7 +196,7 @@ def catching_files(tmp_path_factory) -> dict[str, Path]:
 
 @pytest.mark.parametrize("variant", ["shipped", "checksummed"])
 def test_a_damaged_catching_model_is_refused_or_loads_the_same(catching_files, tmp_path, variant):
-    from bandprec_catching.planner import Catcher
+    from bandprec_catching.plan.planner import Catcher
 
     original = catching_files[variant].read_bytes()
     reference = Catcher.load(catching_files[variant])

@@ -44,7 +44,7 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, rule
 
 import bandprec
 from bandprec import train as tr
-from bandprec.rundir import RunDir, load_checkpoint
+from bandprec.training.rundir import RunDir, load_checkpoint
 
 WRAPPER = Path(__file__).resolve().with_name("_toy_cli.py")
 LONGEST = 24  # steps of an example's run, at most

@@ -62,7 +62,7 @@ def _mix(draw: st.DrawFn, base: np.ndarray, values: st.SearchStrategy[float]) ->
 
 @pytest.fixture(scope="module")
 def catcher():
-    planner = pytest.importorskip("bandprec_catching.planner")
+    planner = pytest.importorskip("bandprec_catching.plan.planner")
     try:
         return planner.Catcher.load()
     except bandprec.errors.CheckpointError as exc:
@@ -141,7 +141,7 @@ def _clear(exc: BaseException) -> None:
 @given(case=layer_inputs())
 def test_dynamics_layer_gives_finite_losses_and_gradients_or_a_clear_error(case):
     layer = bandprec.DynamicsLayer(
-        bandprec.robots.ur10(), dt=DT, damping=case["damping"], precondition=case["precondition"],
+        bandprec.model.robots.ur10(), dt=DT, damping=case["damping"], precondition=case["precondition"],
         start_gradient=case["start_gradient"], trust_region=bandprec.TrustRegion() if case["trust_region"] else None,
     )
     q = torch.tensor(case["q"], requires_grad=True)
@@ -169,7 +169,7 @@ def test_dynamics_layer_gives_finite_losses_and_gradients_or_a_clear_error(case)
 
 
 def _ur10_layer(**kw) -> bandprec.DynamicsLayer:
-    return bandprec.DynamicsLayer(bandprec.robots.ur10(), dt=DT, **kw)
+    return bandprec.DynamicsLayer(bandprec.model.robots.ur10(), dt=DT, **kw)
 
 
 def test_dynamics_that_overflow_raise_floating_point_error_not_nan():

@@ -1,4 +1,4 @@
-"""The compiled kernels (bandprec.kernels) against the Python reference path, their threads and the GIL."""
+"""The compiled kernels (bandprec._native.kernels) against the Python reference path, their threads and the GIL."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ ROBOTS = {"ur10": robots.ur10(), "panda": robots.panda()}
 
 
 def test_the_extension_is_built_and_used():
-    """A normal install builds bandprec._kernels, and the dynamics take the compiled path by default."""
+    """A normal install builds bandprec._native._kernels, and the dynamics take the compiled path by default."""
     assert kernels.available(), kernels.why_unavailable()
     if kernels.mode() != "python":
         for robot in ROBOTS.values():
@@ -172,7 +172,7 @@ def test_robot_pickles_without_its_kernel():
 def test_without_the_extension(monkeypatch):
     """An install without the extension (no compiler) runs the Python path; BANDPREC_KERNELS=compiled says why."""
     monkeypatch.setattr(kernels, "_kernels", None)
-    monkeypatch.setattr(kernels, "_IMPORT_ERROR", "bandprec._kernels could not be imported (No module named x)")
+    monkeypatch.setattr(kernels, "_IMPORT_ERROR", "bandprec._native._kernels could not be imported (No module named x)")
     robot = robots.ur10()
     assert not kernels.available() and not kernels.use_compiled(robot)
     q = np.full((3, 6), 0.2)

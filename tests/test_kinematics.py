@@ -14,8 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from bandprec.kinematics import Kinematics
-from bandprec.robots import ur10
+from bandprec.model.kinematics import Kinematics
+from bandprec.model.robots import ur10
 
 TOL = 1e-10
 UR10_FRAMES = ["tool0", "wrist_2_link", "ee_link", "shoulder_link", "base_link"]

@@ -1,4 +1,4 @@
-"""The compiled task kinematics (bandprec.kinematics_kernels) against the torch reference path (UR10, 7-DoF Panda)."""
+"""The compiled task kinematics (bandprec._native.kinematics_kernels) against the torch reference path (UR10, 7-DoF Panda)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bandprec import kernels, kinematics_kernels, robots
-from bandprec.kinematics import Kinematics
+from bandprec.model.kinematics import Kinematics
 
 ROBOTS = {"ur10": robots.ur10(), "panda": robots.panda()}
 KINEMATICS = {name: Kinematics(robot) for name, robot in ROBOTS.items()}
@@ -166,13 +166,13 @@ def test_other_dtypes_and_the_python_mode_take_the_torch_path(monkeypatch):
 def test_without_the_extension(monkeypatch):
     """A missing extension falls back to the torch path silently, unless BANDPREC_KERNELS=compiled."""
     monkeypatch.setattr(kernels, "_kernels", None)
-    monkeypatch.setattr(kernels, "_IMPORT_ERROR", "bandprec._kernels could not be imported (No module named x)")
+    monkeypatch.setattr(kernels, "_IMPORT_ERROR", "bandprec._native._kernels could not be imported (No module named x)")
     kin = Kinematics(ROBOTS["ur10"])
     q = torch.randn(2, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(7))
     assert_close(kin.position(q, "tool0"), KINEMATICS["ur10"].position(q, "tool0"))
     assert kin._compiled(q) is None
     monkeypatch.setenv("BANDPREC_KERNELS", "compiled")
-    with pytest.raises(kernels.KernelError, match="BANDPREC_KERNELS=compiled, but bandprec._kernels could not be"):
+    with pytest.raises(kernels.KernelError, match="BANDPREC_KERNELS=compiled, but bandprec._native._kernels could not be"):
         kin.position(q, "tool0")
 
 

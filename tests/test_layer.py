@@ -21,8 +21,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
+from bandprec.model.robots import ur10, ur10_urdf
 from bandprec.residuals import ResidualContext, TorqueEffort
-from bandprec.robots import ur10, ur10_urdf
 
 C = 0.9
 JERK_SCALE = 1e-4
@@ -809,7 +809,7 @@ def test_robot_from_urdf_loads_the_ur10():
 
 def test_worker_errors_name_the_sample_in_the_whole_batch():
     """A sample whose matrix is singular is named by its index in the batch, in any process's share."""
-    robot = bandprec.robots.ur10()
+    robot = bandprec.model.robots.ur10()
     q = torch.tensor([0.0, -1.2, 1.6, -1.97, -1.57, 0.0], dtype=torch.float64).expand(4, 5, 6).clone().requires_grad_()
     for workers in (0, 1):
         layer = bandprec.DynamicsLayer(robot, dt=0.008, workers=workers, trust_region=None)
@@ -829,19 +829,19 @@ def test_worker_errors_name_the_sample_in_the_whole_batch():
 
 
 def test_panda_has_seven_arm_joints_and_the_manufacturers_limits():
-    panda = bandprec.robots.panda()
+    panda = bandprec.model.robots.panda()
     assert panda.dof == 7 and panda.joint_names == [f"panda_joint{i}" for i in range(1, 8)]
     np.testing.assert_array_equal(panda.max_torque, [87, 87, 87, 87, 12, 12, 12])
     np.testing.assert_array_equal(panda.max_velocity, [2.175] * 4 + [2.61] * 3)
     assert panda.model.existFrame("panda_hand_tcp")
     # the locked fingers' mass still counts
-    full = pin.buildModelFromUrdf(str(bandprec.robots.panda_urdf()))
+    full = pin.buildModelFromUrdf(str(bandprec.model.robots.panda_urdf()))
     assert pin.computeTotalMass(panda.model) == pytest.approx(pin.computeTotalMass(full), rel=1e-12)
     with pytest.raises(ValueError, match=r"cannot lock \['nope'\]: the model has no such joint; its joints are panda_joint1"):
-        bandprec.Robot.from_urdf(bandprec.robots.panda_urdf(), max_torque=[1] * 7, max_velocity=[1] * 7,
+        bandprec.Robot.from_urdf(bandprec.model.robots.panda_urdf(), max_torque=[1] * 7, max_velocity=[1] * 7,
                                  locked_joints=["nope"])
     locked = bandprec.Robot.from_urdf(
-        bandprec.robots.panda_urdf(), max_torque=[1] * 7, max_velocity=[1] * 7,
+        bandprec.model.robots.panda_urdf(), max_torque=[1] * 7, max_velocity=[1] * 7,
         locked_joints={"panda_finger_joint1": 0.03, "panda_finger_joint2": 0.03},
     )
     assert locked.dof == 7

@@ -1,4 +1,4 @@
-"""bandprec.memory: freed memory stays with the process, so a backward does not fault its arrays in again.
+"""bandprec._native.memory: freed memory stays with the process, so a backward does not fault its arrays in again.
 
     .venv/bin/python tests/test_memory.py     # prints the faults and time per backward, with and without
 """

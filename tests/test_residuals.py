@@ -18,8 +18,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
+from bandprec.model.robots import ur10
 from bandprec.residuals import ResidualContext, RowScaled, TorqueEffort, TorqueLimit, VelocityLimit
-from bandprec.robots import ur10
 
 C_TAU = 0.9
 C_VEL = 0.9

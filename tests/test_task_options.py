@@ -182,7 +182,7 @@ def test_stored_options_pass_the_schemas():
 
     catching, reaching = _catching(), _reaching()
     import bandprec_catching
-    from bandprec_catching.planner import SHIPPED_MODEL
+    from bandprec_catching.plan.planner import SHIPPED_MODEL
 
     shipped = torch.load(Path(bandprec_catching.__file__).parent / SHIPPED_MODEL, map_location="cpu", weights_only=True)
     catching(**shipped["task_options"])

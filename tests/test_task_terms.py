@@ -1,4 +1,4 @@
-"""Frame terms at a time (bandprec.task_terms) on the real UR10 and Panda: residuals against the
+"""Frame terms at a time (bandprec.residuals.frame_terms) on the real UR10 and Panda: residuals against the
 torch kinematics, Jacobians against central finite differences, curvature-only terms in the layer,
 and the per-instance solver (bandprec.solve) against a dense Newton reference.
 """
@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 import bandprec
 from bandprec import stencil
 from bandprec.residuals import ResidualContext
-from bandprec.task_terms import time_knots
+from bandprec.residuals.frame_terms import time_knots
 
 DT = 0.008
 SETTINGS = settings(max_examples=10, deadline=None)
@@ -25,7 +25,7 @@ SETTINGS = settings(max_examples=10, deadline=None)
 
 @functools.cache
 def robot(name: str) -> bandprec.Robot:
-    return getattr(bandprec.robots, name)()
+    return getattr(bandprec.model.robots, name)()
 
 
 FRAMES = {"ur10": "tool0", "panda": "panda_hand_tcp"}

@@ -11,14 +11,15 @@ from _toy import Toy
 
 import bandprec
 from bandprec import tasks
+from bandprec.tasks import registry
 
 
 @pytest.fixture
 def clean_registry(monkeypatch):
-    monkeypatch.setattr(tasks, "_registry", {})
-    monkeypatch.setattr(tasks, "_descriptions", {})
-    monkeypatch.setattr(tasks, "_failed", {})
-    monkeypatch.setattr(tasks, "_warned_modules", set())
+    monkeypatch.setattr(registry, "_registry", {})
+    monkeypatch.setattr(registry, "_descriptions", {})
+    monkeypatch.setattr(registry, "_failed", {})
+    monkeypatch.setattr(registry, "_warned_modules", set())
 
 
 def _fake_distribution(root, name, entry_points, modules):
@@ -108,7 +109,7 @@ def test_a_task_class_with_the_hooks_the_schedule_replaced_is_refused():
 def test_learning_rate_factors_and_groups_are_checked(tmp_path, monkeypatch):
     from _toy import ToySchedule
 
-    import bandprec.train as tr
+    import bandprec.training.train as tr
 
     bandprec.register_task("toy", Toy)
     config = tr.resolve_config({"task": "toy", "steps": 2})

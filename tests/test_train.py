@@ -237,7 +237,7 @@ def test_task_residuals_reach_the_layer(monkeypatch):
 def test_the_progress_bar_shows_the_terms_with_their_units():
     from bandprec_catching import Catching
 
-    from bandprec.train import _postfix
+    from bandprec.training.train import _postfix
 
     row = {"step": 3, "lr": 1e-3, "torque": 9.5, "position": 1.25e-3, "w_position": 1e3, "x_q0_0": 0.1, "time": 2.0}
     assert _postfix(row, Catching.term_units) == "torque=9.5 position=0.00125 m²"

@@ -1,4 +1,4 @@
-"""The per-sample trust-region step (bandprec.trust_region) against dense float64 references, and the
+"""The per-sample trust-region step (bandprec.linalg.trust_region) against dense float64 references, and the
 layer's step control on the real UR10: the region holds, the plain step is kept where it fits,
 ‖s(λ)‖ falls as λ grows, samples stay independent and batch-size invariant.
 """
@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 import bandprec
 from bandprec import band
-from bandprec.trust_region import trust_region_steps
+from bandprec.linalg.trust_region import trust_region_steps
 
 # every test on the compiled kernels and on the Python reference path (tests/conftest.py)
 pytestmark = pytest.mark.usefixtures("kernel_path")
@@ -168,7 +168,7 @@ def test_trust_region_config_checks():
     with pytest.raises(TypeError, match="adaptive"):
         bandprec.TrustRegion(adaptive="yes")
     with pytest.raises(TypeError, match="trust_region"):
-        bandprec.DynamicsLayer(bandprec.robots.ur10(), dt=DT, trust_region=0.1)
+        bandprec.DynamicsLayer(bandprec.model.robots.ur10(), dt=DT, trust_region=0.1)
 
 
 # --------------------------------------------------------------------------- the layer on the UR10
@@ -176,7 +176,7 @@ def test_trust_region_config_checks():
 
 @functools.cache
 def ur10() -> bandprec.Robot:
-    return bandprec.robots.ur10()
+    return bandprec.model.robots.ur10()
 
 
 def _batch(seed: int, bsz: int, T: int, fast: bool):

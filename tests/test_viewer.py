@@ -40,7 +40,7 @@ def _extras() -> list[viewer.SceneObject]:
 @pytest.fixture(scope="module")
 def replay(tmp_path_factory):
     path = tmp_path_factory.mktemp("replay") / "ur10.html"
-    return viewer.replay_html(bandprec.robots.ur10(), _trajectory(), DT, path, start=Q0, extras=_extras(), title="test")
+    return viewer.replay_html(bandprec.model.robots.ur10(), _trajectory(), DT, path, start=Q0, extras=_extras(), title="test")
 
 
 @pytest.fixture(scope="module")
@@ -83,8 +83,8 @@ def test_one_keyframe_per_knot_and_link_at_the_knot_times(replay, commands):
             times = [k["time"] for k in track[name]["keys"]]
             np.testing.assert_allclose(times, DT * np.arange(T + 1))
     # the last keyframe of the wrist is Pinocchio's placement of its mesh at the last knot
-    model, visual = pin.buildModelsFromUrdf(str(bandprec.robots.ur10_urdf()), package_dirs=[str(
-        bandprec.robots.example_robot_data_dir())], geometry_types=pin.GeometryType.VISUAL)
+    model, visual = pin.buildModelsFromUrdf(str(bandprec.model.robots.ur10_urdf()), package_dirs=[str(
+        bandprec.model.robots.example_robot_data_dir())], geometry_types=pin.GeometryType.VISUAL)
     data, gdata = model.createData(), pin.GeometryData(visual)
     pin.updateGeometryPlacements(model, data, visual, gdata, _trajectory()[-1])
     last = tracks["/meshcat/robot/visuals/wrist_3_link_0"][".position"]["keys"][-1]["value"]
@@ -98,7 +98,7 @@ def test_the_objects_move_ride_and_show(commands):
     np.testing.assert_allclose(ball[-1]["value"], [0.6, 0.3, 0.4])
     bat = tracks["/meshcat/extras/bat"][".position"]["keys"]  # rides on tool0: a keyframe per knot
     assert len(bat) == T + 1
-    robot = bandprec.robots.ur10()
+    robot = bandprec.model.robots.ur10()
     pin.framesForwardKinematics(robot.model, robot.data, _trajectory()[-1])
     np.testing.assert_allclose(bat[-1]["value"], robot.data.oMf[robot.frame_id("tool0")].translation, atol=1e-12)
     shown = [(k["time"], k["value"]) for k in tracks["/meshcat/extras/push"][".visible"]["keys"]]
@@ -109,7 +109,7 @@ def test_the_objects_move_ride_and_show(commands):
 
 def test_trajectories_play_one_after_another(tmp_path):
     q = np.stack([_trajectory(10), _trajectory(10)[::-1]])
-    rep = viewer.replay_html(bandprec.robots.ur10(), q, DT, tmp_path / "two.html", start=Q0, gap=0.04, compress=False)
+    rep = viewer.replay_html(bandprec.model.robots.ur10(), q, DT, tmp_path / "two.html", start=Q0, gap=0.04, compress=False)
     assert rep.knots == 2 * 11 + 4  # 4 poses of the joint-space move in the 0.04 s gap
     assert rep.duration == pytest.approx(2 * 10 * DT + 0.04)
     assert viewer.segment_starts([11, 11], DT, 0.04) == pytest.approx([0.0, 10 * DT + 0.04])
@@ -118,10 +118,10 @@ def test_trajectories_play_one_after_another(tmp_path):
 
 
 def test_a_mounted_robot_keeps_its_mount(tmp_path):
-    model = pin.Model(bandprec.robots.ur10().model)
+    model = pin.Model(bandprec.model.robots.ur10().model)
     mount = pin.SE3(np.eye(3), np.array([0.2, 0.3, -0.03]))
     model.jointPlacements[1] = mount * model.jointPlacements[1]
-    rep = viewer.replay_html(model, _trajectory(3), DT, tmp_path / "mounted.html", urdf=bandprec.robots.ur10_urdf(),
+    rep = viewer.replay_html(model, _trajectory(3), DT, tmp_path / "mounted.html", urdf=bandprec.model.robots.ur10_urdf(),
                              compress=False)
     (root,) = [c for c in viewer.read_commands(rep.path) if c["type"] == "set_transform" and c["path"] == "/meshcat/robot"]
     np.testing.assert_allclose(np.array(root["matrix"]).reshape(4, 4).T[:3, 3], [0.2, 0.3, -0.03])
@@ -132,7 +132,7 @@ def test_output_path_errors_come_before_any_work(tmp_path, monkeypatch):
         raise AssertionError("the meshes were loaded before the output path was checked")
 
     monkeypatch.setattr(viewer.pin, "buildModelsFromUrdf", no_work)
-    robot = bandprec.robots.ur10()
+    robot = bandprec.model.robots.ur10()
     with pytest.raises(ValueError, match="is a directory"):
         viewer.replay_html(robot, _trajectory(), DT, tmp_path)
     with pytest.raises(ValueError, match="does not exist"):
@@ -141,7 +141,7 @@ def test_output_path_errors_come_before_any_work(tmp_path, monkeypatch):
 
 
 def test_bad_inputs_are_refused(tmp_path):
-    robot = bandprec.robots.ur10()
+    robot = bandprec.model.robots.ur10()
     with pytest.raises(ValueError, match="D = 6"):
         viewer.replay_html(robot, np.zeros((5, 7)), DT, tmp_path / "r.html")
     with pytest.raises(ValueError, match="dt"):
@@ -164,11 +164,11 @@ def test_bad_inputs_are_refused(tmp_path):
 def test_missing_meshcat_is_a_clear_import_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "meshcat", None)  # import meshcat now fails
     with pytest.raises(ImportError, match=re.escape("pip install 'bandprec[viz]'")):
-        viewer.replay_html(bandprec.robots.ur10(), _trajectory(), DT, tmp_path / "r.html")
+        viewer.replay_html(bandprec.model.robots.ur10(), _trajectory(), DT, tmp_path / "r.html")
 
 
 def test_replay_of_a_runs_test_set(tmp_path):
-    from bandprec.train import resolve_config, train
+    from bandprec.training.train import resolve_config, train
 
     config = resolve_config({"task": "reaching", "steps": 1, "workers": 0, "lr_schedule": "step",
                              "task_options": {"knots": 8, "hidden": 8, "test_grid": 2, "reach_time": None}})

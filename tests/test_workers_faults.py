@@ -23,9 +23,9 @@ import torch
 from _trajectories import DT, D, make_trajectory
 
 import bandprec
-import bandprec.workers as workers_mod
-from bandprec.backward import Backward
-from bandprec.workers import BatchWorkers, WorkerError
+import bandprec.layer.workers as workers_mod
+from bandprec.layer.backward import Backward
+from bandprec.layer.workers import BatchWorkers, WorkerError
 
 POSIX = os.name == "posix"
 
@@ -53,7 +53,7 @@ def _grad(layer: bandprec.DynamicsLayer, case: tuple) -> np.ndarray:
 
 def _layer(**kw) -> bandprec.DynamicsLayer:
     kw.setdefault("trust_region", None)
-    return bandprec.DynamicsLayer(bandprec.robots.ur10(), dt=DT, **kw)
+    return bandprec.DynamicsLayer(bandprec.model.robots.ur10(), dt=DT, **kw)
 
 
 def _reference(case: tuple, **kw) -> np.ndarray:
@@ -127,8 +127,8 @@ def test_an_interrupt_during_the_callers_own_share(pool_layer, monkeypatch, capf
 
 
 _EXIT_SCRIPT = """
-import numpy as np, torch, bandprec, bandprec.workers as wm
-robot = bandprec.robots.ur10()
+import numpy as np, torch, bandprec, bandprec.layer.workers as wm
+robot = bandprec.model.robots.ur10()
 rng = np.random.default_rng(0)
 q0 = rng.uniform(-1, 1, 6)
 def case(seed):
@@ -425,14 +425,14 @@ def test_a_jacobian_that_broadcasts_over_batch_and_knots_is_accepted():
 @pytest.mark.parametrize("dt", [1e300, 1e-300, 1e4, 1e-7, float("inf"), True])
 def test_dt_is_bounded(dt):
     with pytest.raises(ValueError, match=r"dt must be a positive number of seconds in \[1e-06, 1000\]"):
-        bandprec.DynamicsLayer(bandprec.robots.ur10(), dt=dt)
+        bandprec.DynamicsLayer(bandprec.model.robots.ur10(), dt=dt)
     with pytest.raises(ValueError, match=r"dt must be a positive number of seconds in \[1e-06, 1000\]"):
-        bandprec.solve(bandprec.robots.ur10(), np.zeros((1, 3, D)), np.zeros((1, D)), dt=dt)
+        bandprec.solve(bandprec.model.robots.ur10(), np.zeros((1, 3, D)), np.zeros((1, D)), dt=dt)
 
 
 @pytest.mark.parametrize("dt", [1e-6, 1e3])
 def test_dt_at_its_bounds_works(dt):
-    layer = bandprec.DynamicsLayer(bandprec.robots.ur10(), dt=dt)
+    layer = bandprec.DynamicsLayer(bandprec.model.robots.ur10(), dt=dt)
     qt = torch.zeros(1, 3, D, dtype=torch.float64, requires_grad=True)
     with torch.no_grad():
         qt[:, :, 0] = torch.tensor([1e-3, 2e-3, 3e-3])

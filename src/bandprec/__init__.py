@@ -15,28 +15,30 @@ import sys as _sys
 if "torch" not in _sys.modules and "pinocchio" not in _sys.modules:
     _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from . import band, dynamics, errors, kernels, memory, metrics, robots, schedule, stencil, tasks, workers
-from .band import NotPositiveDefiniteError
-from .errors import BandprecError, CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError
-from .kinematics import Kinematics
-from .layer import DynamicsLayer, StartGradient
-from .residuals import (
-    Residual,
-    ResidualContext,
-    RowScaled,
-    TerminalBraking,
-    TorqueEffort,
-    TorqueLimit,
-    VelocityLimit,
-    default_residuals,
-)
-from .robot import Robot
-from .schedule import Schedule
-from .solver import Solution, solve
-from .task_terms import FrameAxis, FramePosition, FrameVelocity
-from .tasks import Task, Trajectory, available_tasks, load_task, register_task
-from .trust_region import TrustRegion
+from bandprec import errors, layer, linalg, model, residuals, tasks, training
+from bandprec._compat import install_aliases as _install_aliases
+from bandprec._native import kernels, memory
+from bandprec.errors import BandprecError, CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError
+from bandprec.layer import workers
+from bandprec.layer.backward import StartGradient
+from bandprec.layer.dynamics_layer import DynamicsLayer
+from bandprec.linalg import band
+from bandprec.linalg.band import NotPositiveDefiniteError
+from bandprec.linalg.trust_region import TrustRegion
+from bandprec.model import dynamics, robots
+from bandprec.model.kinematics import Kinematics
+from bandprec.model.robot import Robot
+from bandprec.residuals import stencil
+from bandprec.residuals.base import Residual, ResidualContext, RowScaled
+from bandprec.residuals.dynamics_terms import TerminalBraking, TorqueEffort, TorqueLimit, VelocityLimit, default_residuals
+from bandprec.residuals.frame_terms import FrameAxis, FramePosition, FrameVelocity
+from bandprec.solver import Solution, solve
+from bandprec.tasks import metrics, schedule
+from bandprec.tasks.registry import available_tasks, load_task, register_task
+from bandprec.tasks.schedule import Schedule
+from bandprec.tasks.task import Task, Trajectory
 
+_install_aliases()
 memory.keep_freed_memory()
 
 __version__ = "0.1.0"
@@ -74,14 +76,19 @@ __all__ = [
     "dynamics",
     "errors",
     "kernels",
+    "layer",
+    "linalg",
     "load_task",
     "memory",
     "metrics",
+    "model",
     "register_task",
+    "residuals",
     "robots",
     "schedule",
     "solve",
     "stencil",
     "tasks",
+    "training",
     "workers",
 ]

@@ -22,7 +22,7 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from .errors import BandprecError, CommandError, ConfigError
+from bandprec.errors import BandprecError, CommandError, ConfigError
 
 __all__ = ["CommandError", "main"]
 
@@ -40,7 +40,7 @@ def _path(value: str | None, what: str) -> Path | None:
 
 
 def _cmd_tasks(args: argparse.Namespace) -> int:
-    from .tasks import available_tasks
+    from bandprec.tasks.registry import available_tasks
 
     tasks = available_tasks()
     if not tasks:
@@ -53,11 +53,11 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from .config import TrainConfig, load_config, resolve_config
-    from .distributed import process_group, rank_environment
-    from .launch import launch, launched
-    from .rundir import RunDir, read_run_config
-    from .train import train
+    from bandprec.training.config import TrainConfig, load_config, resolve_config
+    from bandprec.training.distributed import process_group, rank_environment
+    from bandprec.training.launch import launch, launched
+    from bandprec.training.rundir import RunDir, read_run_config
+    from bandprec.training.train import train
 
     env = rank_environment()
     if args.nproc is not None and args.nproc < 1:
@@ -83,7 +83,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if args.nproc > config.batch_size:
             raise CommandError(f"--nproc {args.nproc} exceeds the batch of {config.batch_size} samples: every rank "
                                "computes a slice of the batch")
-        return launch(args.nproc, args.argv)
+        return launch(args.nproc, args.argv, entry=main)
     with process_group() as ranks:
         result = train(config, run_dir, resume=args.resume, progress=not args.quiet)
     if not ranks.lead:
@@ -97,7 +97,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .sweep import SweepStopped, load_grid, sweep
+    from bandprec.training.sweep import SweepStopped, load_grid, sweep
 
     if args.nproc < 1:
         raise CommandError(f"--nproc must be a positive number of runs, got {args.nproc}")
@@ -113,8 +113,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from .atomic import write_atomic
-    from .rundir import RunDir, load_run
+    from bandprec.training.atomic import write_atomic
+    from bandprec.training.rundir import RunDir, load_run
 
     run_dir = _path(args.run_dir, "the run directory")
     config, task, model = load_run(run_dir)
@@ -131,17 +131,17 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 def _default_steps() -> str:
     """The installed tasks' default run lengths, for ``train --help``."""
-    from . import tasks
-    from .config import TrainConfig
+    from bandprec.tasks import registry
+    from bandprec.training.config import TrainConfig
 
-    tasks.available_tasks()
+    registry.available_tasks()
     fallback = TrainConfig.__dataclass_fields__["steps"].default
-    lengths = [f"{n} {getattr(f, 'default_train', {}).get('steps', fallback)}" for n, f in sorted(tasks._registry.items())]
+    lengths = [f"{n} {getattr(f, 'default_train', {}).get('steps', fallback)}" for n, f in sorted(registry._registry.items())]
     return ", ".join(lengths) if lengths else f"{fallback}"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .tasks import plugin_failed
+    from bandprec.tasks.registry import plugin_failed
 
     parser = argparse.ArgumentParser(
         prog="bandprec", description="Learn robot trajectories from the model-based trajectory loss."
@@ -215,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from .viewer import replay_run
+    from bandprec.viewer import replay_run
 
     run_dir = _path(args.run_dir, "the run directory")
     html = _path(args.html, "--html")
@@ -227,7 +227,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from .plots import plot_run
+    from bandprec.training.plots import plot_run
 
     _path(args.run_dir, "the run directory")
     _path(args.out, "--out")
@@ -241,13 +241,13 @@ def _one_line_warning(message: Warning | str, category: type[Warning], *args: ob
 
 def _own_packages() -> set[str]:
     """The top-level packages whose code is bandprec's or a plugin's (installed or registered)."""
-    from . import tasks
+    from bandprec.tasks import registry
 
     own = {"bandprec", "__main__"}
     for group in (TASKS_GROUP, COMMANDS_GROUP):
         for ep in importlib.metadata.entry_points(group=group):
             own.add(ep.value.split(":", 1)[0].split(".", 1)[0])
-    for factory in tasks._registry.values():
+    for factory in registry._registry.values():
         module = getattr(factory, "__module__", None)
         if isinstance(module, str):
             own.add(module.split(".", 1)[0])
@@ -304,7 +304,7 @@ def _rank_exit(code: int) -> int:
     """A rank of several ends at once (files are closed, its process group destroyed): the interpreter's teardown
     can abort on the threads of torch.distributed still joinable (``terminate called without an active exception``),
     which the launcher would take for a failed rank. Elsewhere: ``code``."""
-    from .distributed import joined
+    from bandprec.training.distributed import joined
 
     if not joined():
         return code
@@ -318,8 +318,8 @@ def _report(exc: Exception) -> int:
 
     A rank of a launched run hands its line to the launcher, which prints the failed run's one line; under torchrun
     each failing rank prints its own, naming itself; a rank that ended because another failed prints nothing."""
-    from .distributed import PeerFailure, rank_environment
-    from .launch import PEER_EXIT, report_rank_error
+    from bandprec.training.distributed import PeerFailure, rank_environment
+    from bandprec.training.launch import PEER_EXIT, report_rank_error
 
     env = rank_environment()
     if isinstance(exc, PeerFailure) and env is not None:

@@ -8,8 +8,8 @@ over the free knots q_1..q_T with the start fixed: L_k are residual terms (the d
 eqs. 7–11 and any task terms in residual form, e.g. :class:`bandprec.FramePosition`), and
 ``task_loss`` is any torch function of the trajectory. Each iteration is a trust-region
 Gauss–Newton step: H of all residual terms (eq. 14, banded), plus the curvature of
-``task_loss`` learned from secant pairs of its gradient (:mod:`bandprec.secant`), solved by
-:func:`bandprec.trust_region.trust_region_steps`; the step is accepted where the true loss
+``task_loss`` learned from secant pairs of its gradient (:mod:`bandprec.layer.step_memory`), solved by
+:func:`bandprec.linalg.trust_region.trust_region_steps`; the step is accepted where the true loss
 falls, and each sample's radius follows the ratio of actual to predicted decrease.
 """
 
@@ -22,11 +22,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .backward import Backward, gives_gradient
-from .residuals import Residual, default_residuals
-from .robot import Robot
-from .secant import low_rank_curvature
-from .trust_region import trust_region_steps
+from bandprec.layer.backward import Backward, gives_gradient
+from bandprec.layer.step_memory import low_rank_curvature
+from bandprec.linalg.trust_region import trust_region_steps
+from bandprec.model.robot import Robot
+from bandprec.residuals.base import Residual
+from bandprec.residuals.dynamics_terms import default_residuals
 
 __all__ = ["Solution", "solve"]
 

@@ -11,7 +11,7 @@ import torch
 from bandprec_catching import BALL_FRAME, START, Catching, SceneConfig, base_time, flight, sample_throws, scene
 from bandprec_catching import loss as L
 from bandprec_catching.ball import TARGET_POSITION_BOX, TARGET_VELOCITY_BOX
-from bandprec_catching.planner import Catcher
+from bandprec_catching.plan.planner import Catcher
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -77,7 +77,7 @@ def test_scene_frames_and_eq19():
     ball, bat, tool = (data.oMf[model.getFrameId(n)] for n in (BALL_FRAME, "bat", "tool0"))
     np.testing.assert_allclose(ball.rotation, tool.rotation, atol=1e-12)  # z axis = torus axis
     np.testing.assert_allclose(ball.translation - bat.translation, cfg.ball_height * bat.rotation[:, 2], atol=1e-12)
-    np.testing.assert_allclose(model.armature, bandprec.robots.UR10_ARMATURE)
+    np.testing.assert_allclose(model.armature, bandprec.model.robots.UR10_ARMATURE)
     np.testing.assert_allclose(ball.translation, [1.0, 0.3, 0.05], atol=2e-3)  # the start faces the box centre
     with pytest.raises(ValueError, match="falls through"):
         SceneConfig(r_ball=0.03)
@@ -205,7 +205,7 @@ def test_short_training_run_and_planner(tmp_path):
 
     rows = list(csv.DictReader((tmp_path / "run" / "log.csv").read_text().splitlines()))  # the start is logged every step
     assert len(rows) == 3 and float(rows[-1]["x_q0_1"]) == pytest.approx(float(result.model.q0.detach()[1]))
-    from bandprec_catching.planner import export
+    from bandprec_catching.plan.planner import export
 
     export(tmp_path / "run", tmp_path / "catcher.pt")
     catcher = Catcher.load(tmp_path / "catcher.pt")

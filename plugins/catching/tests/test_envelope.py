@@ -14,8 +14,8 @@ from bandprec_catching import SceneConfig, loss
 from bandprec_catching import envelope as env
 from bandprec_catching import simulation as sim_
 from bandprec_catching.ball import sample_throws
-from bandprec_catching.contact import contact_model
-from bandprec_catching.planner import Catcher
+from bandprec_catching.physics.contact import contact_model
+from bandprec_catching.plan.planner import Catcher
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

@@ -12,8 +12,8 @@ import pytest
 import torch
 from bandprec_catching import sample_throws
 from bandprec_catching.evaluation import catch_error
-from bandprec_catching.planner import CATCH_TOLERANCE, SHIPPED_MODEL, Catcher, export
-from bandprec_catching.refinement import METHODS
+from bandprec_catching.plan.planner import CATCH_TOLERANCE, SHIPPED_MODEL, Catcher, export
+from bandprec_catching.plan.refinement import METHODS
 
 from bandprec.cli import main
 from bandprec.errors import CheckpointError
@@ -76,7 +76,7 @@ def test_catch_exits_3_for_a_plan_that_is_not_ok_and_still_prints_it(capsys):
 
 def test_a_plan_that_is_not_ok_is_still_simulated(shipped):
     pytest.importorskip("mujoco")
-    from bandprec_catching.simulation import MISSED, simulate
+    from bandprec_catching.physics.simulation import MISSED, simulate
 
     result = simulate(shipped.plan(np.array([UNREACHABLE[0]]), np.array([UNREACHABLE[1]])))
     assert result.verdict.tolist() == [MISSED] and result.served == 1  # the physics agrees with ok = false
@@ -212,7 +212,7 @@ def test_output_paths_are_checked_before_planning(tmp_path, no_planning, capsys)
 def test_a_catch_before_the_first_knot_is_not_claimed_refined():
     """The ramp cannot move q(t) for t < Δt (its other end is the fixed start): the solve's residual
     would not be the plan's error there, so such a catch is left unrefined and its error is the plan's."""
-    from bandprec_catching.refinement import kinematic_correction
+    from bandprec_catching.plan.refinement import kinematic_correction
     from bandprec_catching.task import Catching
 
     task = Catching(knots=10)

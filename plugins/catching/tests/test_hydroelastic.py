@@ -10,8 +10,8 @@ import pytest
 import torch
 from bandprec_catching import SceneConfig, sample_throws
 from bandprec_catching import simulation as sim_
-from bandprec_catching.driver import BatKinematics
-from bandprec_catching.planner import Catcher
+from bandprec_catching.physics.driver import BatKinematics
+from bandprec_catching.plan.planner import Catcher
 from scipy.spatial.transform import Rotation
 
 pytest.importorskip("pydrake")  # a fallback only: make install puts Drake in (the drake extra)

@@ -1,4 +1,4 @@
-"""The planner's NumPy forward (bandprec_catching.inference) against the torch model, and Catcher.plan against refine()."""
+"""The planner's NumPy forward (bandprec_catching.plan.inference) against the torch model, and Catcher.plan against refine()."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 from bandprec_catching import Catching, sample_throws
-from bandprec_catching.inference import FrozenModel
-from bandprec_catching.planner import Catcher
-from bandprec_catching.refinement import refine
+from bandprec_catching.plan.inference import FrozenModel
+from bandprec_catching.plan.planner import Catcher
+from bandprec_catching.plan.refinement import refine
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

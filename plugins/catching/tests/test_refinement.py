@@ -9,8 +9,14 @@ import torch
 from bandprec_catching import START, Catching, sample_throws
 from bandprec_catching.evaluation import catch_error
 from bandprec_catching.loss import at_time
-from bandprec_catching.planner import Catcher
-from bandprec_catching.refinement import _catch_configuration, catch_distance, kinematic_correction, network_refinement, refine
+from bandprec_catching.plan.planner import Catcher
+from bandprec_catching.plan.refinement import (
+    _catch_configuration,
+    catch_distance,
+    kinematic_correction,
+    network_refinement,
+    refine,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

@@ -1,4 +1,4 @@
-"""The catching replay (bandprec_catching.replay): the scene's objects, the ball's path, the HTML file, stills."""
+"""The catching replay (bandprec_catching.pictures.replay): the scene's objects, the ball's path, the HTML file, stills."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ pytest.importorskip("meshcat", reason="the HTML replay needs the optional meshca
 
 from bandprec_catching import replay as rp
 from bandprec_catching.collisions import MOUNT_SIZE
-from bandprec_catching.planner import Catcher
+from bandprec_catching.plan.planner import Catcher
 
 from bandprec import viewer
 
@@ -28,7 +28,7 @@ def plan():
 @pytest.fixture(scope="module")
 def simulated(plan):
     pytest.importorskip("mujoco", reason="the contact simulation needs MuJoCo (pip install 'bandprec-catching[sim]')")
-    from bandprec_catching.simulation import simulate
+    from bandprec_catching.physics.simulation import simulate
 
     return simulate(plan, record=True)
 

@@ -25,11 +25,11 @@ from __future__ import annotations
 
 import pinocchio as pin  # noqa: F401  (tests patch ``viewer.pin.buildModelsFromUrdf``)
 
-from .objects import KINDS, Camera, SceneObject, arrow, box, marker, polyline, sphere, torus
-from .page import check_output_path, read_commands, require_meshcat
-from .replay import Replay, replay_html, segment_starts
-from .runs import replay_run
-from .screenshot import find_chromium, screenshot
+from bandprec.viewer.objects import KINDS, Camera, SceneObject, arrow, box, marker, polyline, sphere, torus
+from bandprec.viewer.page import check_output_path, read_commands, require_meshcat
+from bandprec.viewer.replay import Replay, replay_html, segment_starts
+from bandprec.viewer.runs import replay_run
+from bandprec.viewer.screenshot import find_chromium, screenshot
 
 __all__ = [
     "KINDS",

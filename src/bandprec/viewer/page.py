@@ -15,7 +15,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from .objects import Camera
+from bandprec.viewer.objects import Camera
 
 __all__ = ["OfflineWindow", "check_output_path", "read_commands", "require_meshcat"]
 

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from ..atomic import write_atomic
-from ..robot import Robot
-from .objects import Camera, SceneObject, translation
-from .page import OfflineWindow, check_output_path, require_meshcat
-from .shapes import add_object
-from .urdf import base_offset, frame_id, joint_map, load_visuals, robot_model, robot_name
+from bandprec.model.robot import Robot
+from bandprec.training.atomic import write_atomic
+from bandprec.viewer.objects import Camera, SceneObject, translation
+from bandprec.viewer.page import OfflineWindow, check_output_path, require_meshcat
+from bandprec.viewer.shapes import add_object
+from bandprec.viewer.urdf import base_offset, frame_id, joint_map, load_visuals, robot_model, robot_name
 
 __all__ = ["Replay", "replay_html", "segment_starts"]
 

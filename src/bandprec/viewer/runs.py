@@ -8,9 +8,9 @@ import os
 from pathlib import Path
 from typing import Any
 
-from .objects import SceneObject
-from .page import check_output_path, require_meshcat
-from .replay import Replay, replay_html, segment_starts
+from bandprec.viewer.objects import SceneObject
+from bandprec.viewer.page import check_output_path, require_meshcat
+from bandprec.viewer.replay import Replay, replay_html, segment_starts
 
 __all__ = ["replay_run"]
 
@@ -26,7 +26,7 @@ def replay_run(
     """
     import torch
 
-    from ..rundir import load_run
+    from bandprec.training.rundir import load_run
 
     out = check_output_path(path)
     require_meshcat()

@@ -7,7 +7,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from .page import check_output_path
+from bandprec.viewer.page import check_output_path
 
 __all__ = ["find_chromium", "screenshot"]
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from .objects import SceneObject, hex_color
+from bandprec.viewer.objects import SceneObject, hex_color
 
 __all__ = ["add_object", "arrow_mesh", "torus_mesh", "tube_mesh"]
 

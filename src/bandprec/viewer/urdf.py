@@ -12,11 +12,11 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from ..robot import Robot
+from bandprec.model.robot import Robot
 
 __all__ = ["base_offset", "frame_id", "joint_map", "load_visuals", "robot_model", "robot_name"]
 
-#: Ready-made robots by name prefix, and the :mod:`bandprec.robots` function that gives their URDF.
+#: Ready-made robots by name prefix, and the :mod:`bandprec.model.robots` function that gives their URDF.
 _KNOWN = (("ur10", "ur10_urdf"), ("panda", "panda_urdf"))
 
 
@@ -29,7 +29,7 @@ def robot_model(
     robot: Robot | pin.Model | str | os.PathLike[str], urdf: str | os.PathLike[str] | None
 ) -> tuple[pin.Model, Path]:
     """The kinematic model to animate and the URDF that holds its meshes."""
-    from .. import robots
+    from bandprec.model import robots
 
     if isinstance(robot, (str, os.PathLike)):
         path = Path(robot)
@@ -69,7 +69,7 @@ def load_visuals(urdf: Path, package_dirs: Sequence[str | os.PathLike[str]] | No
 
 def _default_package_dirs(urdf: Path) -> list[str]:
     """Where ``package://`` paths are looked up: example-robot-data's share folder (if installed), the URDF's folders."""
-    from ..robots import example_robot_data_dir
+    from bandprec.model.robots import example_robot_data_dir
 
     dirs = []
     with contextlib.suppress(ValueError):  # not installed: the URDF's own folders only

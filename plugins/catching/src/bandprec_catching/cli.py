@@ -68,7 +68,7 @@ def _check_output_dir(path: str, flag: str) -> None:
 
 
 def _refine_arguments(p: argparse.ArgumentParser) -> None:
-    from .refinement import METHODS
+    from bandprec_catching.plan.refinement import METHODS
 
     p.add_argument("--refine", choices=METHODS, default="kinematic",
                    help="a-posteriori refinement (Sec. 5.5): ours (kinematic, the default), the paper's (network), "
@@ -77,8 +77,8 @@ def _refine_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _contact_arguments(p: argparse.ArgumentParser, envelope: bool = False) -> None:
-    from .contact import CONES
-    from .simulation import ENGINES, ContactConfig
+    from bandprec_catching.physics.contact import CONES
+    from bandprec_catching.physics.simulation import ENGINES, ContactConfig
 
     d = ContactConfig()
     tail = "; given, only this setting is simulated, not the envelope" if envelope else ""
@@ -95,7 +95,7 @@ def _contact_arguments(p: argparse.ArgumentParser, envelope: bool = False) -> No
 
 def _cell(args: argparse.Namespace):
     """The contact setting of the command line (the defaults where a flag is not given)."""
-    from .envelope import Cell
+    from bandprec_catching.physics.envelope import Cell
 
     d = Cell()
     if args.ball_radius is not None and not 0 < args.ball_radius < 1000:
@@ -146,9 +146,9 @@ def _simulate(args: argparse.Namespace) -> int:
 
     import torch
 
-    from .ball import sample_throws
-    from .envelope import default_envelope, simulate_envelope
-    from .planner import Catcher
+    from bandprec_catching.ball import sample_throws
+    from bandprec_catching.physics.envelope import default_envelope, simulate_envelope
+    from bandprec_catching.plan.planner import Catcher
 
     if args.throws < 1:
         raise ValueError(f"--throws must be a positive number, got {args.throws}")
@@ -197,7 +197,7 @@ def _simulate(args: argparse.Namespace) -> int:
         with open(args.json, "w") as fh:
             json.dump(summary, fh, indent=2)
     if args.html:
-        from .replay import write_replays
+        from bandprec_catching.pictures.replay import write_replays
 
         worst = int(np.argmin(result.rates))
         for path in write_replays(plan, result.results[worst], args.html, cells[worst].contact()):
@@ -234,8 +234,7 @@ class _Progress:
 
 def _run(args: argparse.Namespace) -> int:
     import bandprec
-
-    from .planner import CATCH_TOLERANCE, Catcher
+    from bandprec_catching.plan.planner import CATCH_TOLERANCE, Catcher
 
     if args.plot:
         _check_output_dir(args.plot, "--plot")
@@ -253,14 +252,14 @@ def _run(args: argparse.Namespace) -> int:
         print(f"this throw cannot be served: {plan.reason[0]}")
         return 1
     traj = plan.trajectory()
-    torque, velocity = bandprec.metrics.limit_ratios(catcher.task.robot, plan.dt, traj.q, traj.q_start)
+    torque, velocity = bandprec.tasks.metrics.limit_ratios(catcher.task.robot, plan.dt, traj.q, traj.q_start)
     print(f"catch at t = {plan.t_catch[0]:.3f} s, ball at {np.round(plan.p_catch[0], 3).tolist()} m "
           f"moving {np.round(plan.v_catch[0], 2).tolist()} m/s")
     print(f"bat–ball distance at the catch: {1e3 * plan.catch_error[0]:.1f} mm")
     print(f"peak torque {100 * torque[0]:.0f} % and peak velocity {100 * velocity[0]:.0f} % of the limits")
     print(f"trajectory: {plan.q.shape[1]} knots at {1 / plan.dt:.0f} Hz from start {np.round(plan.q_start, 3).tolist()} rad")
     if args.plot or args.html:
-        from .simulation import simulate
+        from bandprec_catching.physics.simulation import simulate
 
         cell = _cell(args)
         result = simulate(plan, cell.contact(), cell.scene(plan.scene), record=True, engine=args.engine)
@@ -271,12 +270,12 @@ def _run(args: argparse.Namespace) -> int:
         else:
             print(f"simulated: {result.verdict[0]}")
     if args.plot:
-        from .pictures import save_pictures
+        from bandprec_catching.pictures.figures import save_pictures
 
         for path in save_pictures(plan, 0, recording, args.plot):
             print(f"written {path}")
     if args.html:
-        from .replay import replay_html
+        from bandprec_catching.pictures.replay import replay_html
 
         replay = replay_html(plan, args.html, 0, result, contact=_contact(args))
         print(f"written {replay.path} ({replay.size / 1e6:.1f} MB, {replay.duration:.2f} s; open it in a browser)")

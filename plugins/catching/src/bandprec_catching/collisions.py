@@ -13,9 +13,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from bandprec.robots import example_robot_data_dir, ur10_urdf
-
-from .scene import SceneConfig, scene
+from bandprec.model.robots import example_robot_data_dir, ur10_urdf
+from bandprec_catching.scene import SceneConfig, scene
 
 __all__ = ["CollisionChecker"]
 

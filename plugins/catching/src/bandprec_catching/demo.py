@@ -12,10 +12,9 @@ import numpy as np
 import torch
 
 import bandprec
-
-from .ball import sample_throws
-from .evaluation import catch_error
-from .planner import Catcher
+from bandprec_catching.ball import sample_throws
+from bandprec_catching.evaluation import catch_error
+from bandprec_catching.plan.planner import Catcher
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
         elapsed = time.perf_counter() - t0
         traj = plan.trajectory()
         err = catch_error(catcher.task.geometry, traj).numpy()[plan.served] * 1e3
-        torque, velocity = bandprec.metrics.limit_ratios(catcher.task.robot, plan.dt, traj.q, traj.q_start)
+        torque, velocity = bandprec.tasks.metrics.limit_ratios(catcher.task.robot, plan.dt, traj.q, traj.q_start)
         print(f"{label:34s} {err.mean():7.2f} {np.percentile(err, 95):7.2f} {err.max():7.2f}"
               f"   {int((torque > 1).sum()):7d}  {int((velocity > 1).sum()):7d}")
     print("(over τ*, over q̇*: plans that exceed a joint's torque or velocity limit anywhere)")
@@ -54,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.simulate > 0:
         import os
 
-        from .simulation import ContactConfig, simulate, subset
+        from bandprec_catching.physics.simulation import ContactConfig, simulate, subset
 
         n = min(args.simulate, len(throws))
         contact = ContactConfig()

@@ -11,11 +11,10 @@ import torch
 from torch import nn
 
 from bandprec import DynamicsLayer, Trajectory
-
-from .collisions import CollisionChecker
-from .geometry import CatchGeometry, HasGeometry, geometry_of
-from .interpolation import at_time
-from .refinement import kinematic_correction, network_passes, refine
+from bandprec_catching.collisions import CollisionChecker
+from bandprec_catching.geometry import CatchGeometry, HasGeometry, geometry_of
+from bandprec_catching.interpolation import at_time
+from bandprec_catching.plan.refinement import kinematic_correction, network_passes, refine
 
 __all__ = ["EvaluatedTask", "catch_error", "evaluate", "median_ms"]
 

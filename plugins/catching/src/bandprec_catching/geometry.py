@@ -1,7 +1,7 @@
 """What the refinements and the evaluation need of a catching task: its robot, kinematics, ball frame and knots.
 
 :class:`CatchGeometry` is the small, frozen view that :meth:`bandprec_catching.Catching.geometry`
-returns, so that :mod:`~bandprec_catching.refinement` and :mod:`~bandprec_catching.evaluation`
+returns, so that :mod:`~bandprec_catching.plan.refinement` and :mod:`~bandprec_catching.evaluation`
 need not know the task (the modules import one way: geometry → refinement → evaluation → task).
 Its fields carry the task's names, and the objects are the task's own (not copies).
 """
@@ -13,8 +13,7 @@ from typing import Protocol
 
 import bandprec
 from bandprec import Kinematics
-
-from .scene import SceneConfig
+from bandprec_catching.scene import SceneConfig
 
 __all__ = ["CatchGeometry", "HasGeometry", "geometry_of"]
 

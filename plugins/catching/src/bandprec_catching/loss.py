@@ -5,9 +5,8 @@ from __future__ import annotations
 import torch
 
 from bandprec import Kinematics
-
-from .ball import GRAVITY
-from .interpolation import at_time
+from bandprec_catching.ball import GRAVITY
+from bandprec_catching.interpolation import at_time
 
 __all__ = ["at_time", "balance", "catch_terms", "mount_clearance", "rebound", "rebound_velocity", "shoulder_lift"]
 

@@ -26,7 +26,7 @@ import numpy as np
 import pinocchio as pin
 
 import bandprec
-from bandprec.robots import UR10_ARMATURE, UR10_MAX_TORQUE, UR10_MAX_VELOCITY, ur10_urdf
+from bandprec.model.robots import UR10_ARMATURE, UR10_MAX_TORQUE, UR10_MAX_VELOCITY, ur10_urdf
 
 __all__ = ["BALL_FRAME", "SceneConfig", "robot", "scene"]
 

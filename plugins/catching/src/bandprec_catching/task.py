@@ -13,12 +13,11 @@ from torch import nn
 import bandprec
 from bandprec import Kinematics, Task, Trajectory
 from bandprec.tasks import PAPER_DYNAMICS_WEIGHTS, Option
-
-from . import evaluation, loss
-from .ball import sample_throws
-from .geometry import CatchGeometry
-from .networks import CatchingModel
-from .scene import BALL_FRAME, SceneConfig, robot
+from bandprec_catching import evaluation, loss
+from bandprec_catching.ball import sample_throws
+from bandprec_catching.geometry import CatchGeometry
+from bandprec_catching.plan.networks import CatchingModel
+from bandprec_catching.scene import BALL_FRAME, SceneConfig, robot
 
 __all__ = ["CURVATURE", "MAX_KNOTS", "START", "Catching", "CatchingSchedule"]
 
@@ -268,7 +267,7 @@ class Catching(Task):
 
     def test_inputs(self) -> torch.Tensor:
         """A regular grid over the 6-D box of target states, traced back 1 s (``test_grid`` points per axis)."""
-        from .ball import TARGET_POSITION_BOX, TARGET_VELOCITY_BOX, TRACE_BACK, flight
+        from bandprec_catching.ball import TARGET_POSITION_BOX, TARGET_VELOCITY_BOX, TRACE_BACK, flight
 
         axes = [
             torch.linspace(lo, hi, int(n), dtype=torch.float64)
@@ -283,4 +282,4 @@ class Catching(Task):
         return evaluation.evaluate(self, model, inputs)
 
     def limit_ratios(self, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
-        return bandprec.metrics.limit_ratios(self._robot, self.dt, trajectory.q, trajectory.q_start)
+        return bandprec.tasks.metrics.limit_ratios(self._robot, self.dt, trajectory.q, trajectory.q_start)

@@ -19,7 +19,7 @@ from torch import nn
 
 import bandprec
 from bandprec import Kinematics, Task, Trajectory
-from bandprec.tasks import Option
+from bandprec.tasks.options import Option
 
 __all__ = ["ARMS", "MAX_HIDDEN", "MAX_KNOTS", "Arm", "Reaching", "ReachingNet"]
 
@@ -47,9 +47,9 @@ class Arm:
 
 #: The UR10 (the default) and the 7-joint Franka Emika Panda (its "ready" pose, a box in front within reach).
 ARMS = {
-    "ur10": Arm(bandprec.robots.ur10, "tool0", START, BOX),
+    "ur10": Arm(bandprec.model.robots.ur10, "tool0", START, BOX),
     "panda": Arm(
-        bandprec.robots.panda, "panda_hand_tcp", (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785),
+        bandprec.model.robots.panda, "panda_hand_tcp", (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785),
         ((0.35, 0.6), (-0.25, 0.25), (0.2, 0.5)),
     ),
 }
@@ -227,7 +227,7 @@ class Reaching(Task):
         position, rotation = self.kinematics.placement(traj.q[:, self.reach_knot - 1 :], self.frame)
         error = (position - inputs[:, None, :3]).norm(dim=-1)  # [N, hold knots]
         at_reach, worst = error[:, 0].numpy() * 1e3, error.max(dim=1).values.numpy() * 1e3
-        torque, velocity = bandprec.metrics.limit_ratios(self._robot, self.dt, traj.q, traj.q_start)
+        torque, velocity = bandprec.tasks.metrics.limit_ratios(self._robot, self.dt, traj.q, traj.q_start)
         metrics = {
             "test_targets": float(len(inputs)),
             "position_error_mean_mm": float(at_reach.mean()),

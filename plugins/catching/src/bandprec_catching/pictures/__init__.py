@@ -1,0 +1,1 @@
+"""Pictures of plans: 3-D replays (meshcat) and figures (matplotlib)."""

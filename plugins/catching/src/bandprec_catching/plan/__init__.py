@@ -1,0 +1,1 @@
+"""Planning: the catching networks, their NumPy inference, the a-posteriori refinements, the planner."""

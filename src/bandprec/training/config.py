@@ -1,0 +1,217 @@
+"""The settings of a training run: :class:`TrainConfig`, filled from the task's defaults and read from config files.
+
+``resolve_config`` puts a task's preferred settings (``Task.default_train``) under a mapping of
+fields and records the task's options in full; ``load_config`` reads a JSON or TOML file. Every
+invalid config raises :class:`~bandprec.errors.ConfigError` naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bandprec._native import kernels
+from bandprec.errors import ConfigError
+from bandprec.layer.dynamics_layer import DynamicsLayer
+from bandprec.linalg.trust_region import TrustRegion
+from bandprec.residuals.dynamics_terms import default_residuals
+from bandprec.tasks.registry import load_task
+from bandprec.tasks.task import Task
+
+__all__ = ["TrainConfig", "build_layer", "load_config", "resolve_config"]
+
+
+def _default_workers() -> int:
+    """0 where the compiled kernels are built (their threads use the cores already: catching trained at 17.16
+    steps/s against 16.54 with one helper, docs/training.md); else one helper process on ≥ 2 cores."""
+    if kernels.mode() != "python" and kernels.available():
+        return 0
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return 1 if cores >= 2 else 0
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a run. Task defaults (``Task.default_train``) fill unset fields."""
+
+    task: str
+    task_options: dict[str, Any] = field(default_factory=dict)
+    steps: int = 2000
+    batch_size: int = 16
+    optimizer: str = "SGD"
+    optimizer_options: dict[str, Any] = field(default_factory=dict)
+    lr: float = 5e-4
+    lr_schedule: str = "step"  # "step": × lr_decay every lr_decay_every steps; "cosine"; "constant"
+    lr_decay: float = 0.9
+    lr_decay_every: int = 100
+    clip_grad_norm: float | None = None  # clip the parameters' gradient to this norm before each step
+    checkpoint_every: int = 100
+    seed: int = 0
+    precondition: bool = True
+    damping: float = 0.0  # the smallest λ with the trust region; the fixed λ without one
+    trust_radius: float | None = 0.1  # rad per knot (bandprec.TrustRegion); null: fixed damping
+    start_gradient: str = "none"
+    torque_limit_fraction: float = 0.9
+    velocity_limit_fraction: float = 0.9
+    workers: int = field(default_factory=_default_workers)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
+        """A config from a mapping; unknown keys and wrong types raise :class:`~bandprec.errors.ConfigError`."""
+        _check_mapping(data)
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(data) - set(names)
+        if unknown:
+            raise ConfigError(f"unknown config keys {sorted(unknown)}; known: {sorted(names)}")
+        if "task" not in data:
+            raise ConfigError("the config must name a task")
+        config = cls(**data)
+        config.validate()
+        return config
+
+    def validate(self) -> None:
+        """Raise :class:`~bandprec.errors.ConfigError` naming the first invalid field."""
+        checks = [
+            (isinstance(self.task, str) and self.task, "task must be a task name"),
+            (isinstance(self.task_options, dict), "task_options must be a mapping"),
+            (isinstance(self.optimizer_options, dict), "optimizer_options must be a mapping"),
+            (_is_int(self.steps) and self.steps >= 0, f"steps must be a non-negative integer, got {self.steps!r}"),
+            (
+                _is_int(self.batch_size) and self.batch_size >= 1,
+                f"batch_size must be a positive integer, got {self.batch_size!r}",
+            ),
+            (_is_num(self.lr) and self.lr > 0, f"lr must be positive, got {self.lr!r}"),
+            (
+                _is_num(self.torque_limit_fraction) and 0 <= self.torque_limit_fraction < 1,
+                f"torque_limit_fraction must lie in [0, 1), got {self.torque_limit_fraction!r}",
+            ),
+            (
+                _is_num(self.velocity_limit_fraction) and 0 <= self.velocity_limit_fraction < 1,
+                f"velocity_limit_fraction must lie in [0, 1), got {self.velocity_limit_fraction!r}",
+            ),
+            (
+                self.lr_schedule in ("step", "cosine", "constant"),
+                f"lr_schedule must be step, cosine or constant, got {self.lr_schedule!r}",
+            ),
+            (_is_num(self.lr_decay) and 0 < self.lr_decay <= 1, f"lr_decay must lie in (0, 1], got {self.lr_decay!r}"),
+            (_is_int(self.lr_decay_every) and self.lr_decay_every >= 1, "lr_decay_every must be a positive integer"),
+            (_is_int(self.checkpoint_every) and self.checkpoint_every >= 1, "checkpoint_every must be a positive integer"),
+            (
+                self.clip_grad_norm is None or (_is_num(self.clip_grad_norm) and self.clip_grad_norm > 0),
+                f"clip_grad_norm must be positive or null, got {self.clip_grad_norm!r}",
+            ),
+            (_is_int(self.seed), f"seed must be an integer, got {self.seed!r}"),
+            (isinstance(self.precondition, bool), "precondition must be true or false"),
+            (_is_num(self.damping) and self.damping >= 0, f"damping must be non-negative, got {self.damping!r}"),
+            (
+                self.trust_radius is None or (_is_num(self.trust_radius) and self.trust_radius > 0),
+                f"trust_radius must be a positive number of radians per knot or null, got {self.trust_radius!r}",
+            ),
+            (self.start_gradient in ("none", "exact"), f"start_gradient must be none or exact, got {self.start_gradient!r}"),
+            (_is_int(self.workers) and self.workers >= 0, f"workers must be a non-negative integer, got {self.workers!r}"),
+            (hasattr(torch.optim, str(self.optimizer)), f"optimizer must name a torch.optim class, got {self.optimizer!r}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(message)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _json_kind(value: Any) -> str:
+    """What a JSON value is, in words ("a list", "null")."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, (list, tuple)):
+        return "a list"
+    return f"a {type(value).__name__}"
+
+
+def _check_mapping(data: Any) -> None:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"the config must be a JSON object of TrainConfig fields, not {_json_kind(data)}")
+
+
+def resolve_config(data: Mapping[str, Any]) -> TrainConfig:
+    """A config from a mapping, with the task's preferred settings (``Task.default_train``) under it."""
+    _check_mapping(data)
+    if "task" not in data:
+        raise ConfigError("the config must name a task")
+    options = data.get("task_options", {})
+    if not isinstance(options, dict):
+        raise ConfigError("task_options must be a mapping")
+    task = load_task(data["task"], **options)
+    # the task's options in full, defaults included, so that config.json records what was trained
+    return TrainConfig.from_dict({**dict(task.default_train), **dict(data), "task_options": _plain(task.options)})
+
+
+def _plain(options: Mapping[str, Any]) -> dict[str, Any]:
+    """A JSON-compatible copy of task options (tuples become lists, as JSON would read them back)."""
+    return json.loads(json.dumps(dict(options)))
+
+
+def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a JSON or TOML config file, which must hold an object (a table) of TrainConfig fields."""
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"config file not found: {path}")
+    if path.is_dir():
+        raise ConfigError(f"config file {path} is a directory")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"cannot parse config file {path}: {exc}") from None
+    if not text.strip():
+        raise ConfigError(f"config file {path} is empty; it must hold a JSON object of TrainConfig fields")
+    try:
+        if path.suffix == ".toml":
+            import tomllib
+
+            data = tomllib.loads(text)
+        else:
+            data = json.loads(text)
+    except ValueError as exc:
+        raise ConfigError(f"cannot parse config file {path}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a JSON object of TrainConfig fields, not {_json_kind(data)}")
+    return data
+
+
+def build_layer(task: Task, config: TrainConfig) -> DynamicsLayer:
+    """The dynamics layer of a run: the task's residual terms (or the paper's three) and its task residuals."""
+    terms = task.residuals()
+    if terms is None:
+        terms = default_residuals(config.torque_limit_fraction, config.velocity_limit_fraction)
+    return DynamicsLayer(
+        task.robot,
+        dt=task.dt,
+        residuals=list(terms) + list(task.task_residuals()),
+        damping=config.damping,
+        trust_region=None if config.trust_radius is None else TrustRegion(radius=config.trust_radius),
+        start_gradient=config.start_gradient,  # type: ignore[arg-type]
+        precondition=config.precondition,
+        workers=config.workers,
+    )
