@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bandprec_catching import envelope as env
-from bandprec_catching import simulation as sim
 from bandprec_catching.ball import sample_throws
+from bandprec_catching.physics import envelope as env
+from bandprec_catching.physics import simulation as sim
 from bandprec_catching.pictures.figures import animate
 from bandprec_catching.plan.planner import Catcher, Plan
 

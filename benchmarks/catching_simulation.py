@@ -27,8 +27,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from bandprec_catching import Catching, SceneConfig, sample_throws  # noqa: E402
-from bandprec_catching import simulation as sim  # noqa: E402
 from bandprec_catching.evaluation import catch_error  # noqa: E402
+from bandprec_catching.physics import simulation as sim  # noqa: E402
 from bandprec_catching.plan.planner import Catcher, Plan  # noqa: E402
 
 from bandprec.training.plots import pyplot, save_figure  # noqa: E402

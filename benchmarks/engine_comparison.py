@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from bandprec_catching import sample_throws
-from bandprec_catching import simulation as sim_
+from bandprec_catching.physics import simulation as sim_
 from bandprec_catching.plan.planner import Catcher, Plan
 from bandprec_catching.scene import SceneConfig
 

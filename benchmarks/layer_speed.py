@@ -24,9 +24,12 @@ import pinocchio as pin
 import torch
 
 import bandprec
-from bandprec import ResidualContext, band, dynamics, kernels, robots
-from bandprec import backward as backward_module
+from bandprec import ResidualContext
+from bandprec._native import kernels
+from bandprec.layer import backward as backward_module
 from bandprec.layer.backward import Backward
+from bandprec.linalg import band
+from bandprec.model import dynamics, robots
 
 from _timing import interleaved, on_path  # isort: skip (benchmarks/)
 

@@ -26,7 +26,7 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from bandprec import train as trainer  # noqa: E402
+from bandprec.training import train as trainer  # noqa: E402
 from bandprec.training.config import resolve_config  # noqa: E402
 from bandprec.training.rundir import RunDir  # noqa: E402
 from bandprec.training.train import train  # noqa: E402

@@ -18,8 +18,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from bandprec_catching import replay
 from bandprec_catching.physics.simulation import ContactConfig, simulate
+from bandprec_catching.pictures import replay
 from bandprec_catching.plan.planner import Catcher
 from PIL import Image
 

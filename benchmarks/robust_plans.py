@@ -20,10 +20,10 @@ import dataclasses
 import time
 
 import torch
-from bandprec_catching import envelope as env
 from bandprec_catching import loss
 from bandprec_catching.ball import sample_throws
 from bandprec_catching.interpolation import at_time
+from bandprec_catching.physics import envelope as env
 from bandprec_catching.plan.planner import Catcher
 from bandprec_catching.plan.refinement import kinematic_correction
 

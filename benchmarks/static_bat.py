@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 from bandprec_catching import SceneConfig
-from bandprec_catching import envelope as env
-from bandprec_catching import simulation as sim
+from bandprec_catching.physics import envelope as env
+from bandprec_catching.physics import simulation as sim
 from scipy.spatial.transform import Rotation
 
 from bandprec.training.plots import pyplot, save_figure

@@ -6,7 +6,8 @@ The problem: free trajectory parameters q_1..q_T (no network), the robot startin
 its tool at a target point at mid-trajectory: f(q) = L_τ + L_τ* + 5 L_q̇* (the paper's
 weights, Sec. 5.4) + α ‖p_tool(q_{T/2}) − p*‖². Each cell of the envelope (robot × T × α)
 is run with ``torch.optim.SGD`` at every learning rate of the sweep for 150 steps through
-``bandprec.DynamicsLayer(robot, dt=0.008)`` with nothing else set, and through the fixed
+``bandprec.DynamicsLayer(robot, dt=0.008)`` with nothing else set (the loop passes the layer's own
+``memory=layer.new_memory()``, a per-instance loop's state), and through the fixed
 damping λ = 0 of the original op for comparison. The loss is not convex: f* is the best local optimum found, by the per-instance solve
 (``bandprec.solve``, the target as a ``FramePosition`` term, to a relative decrease of
 1e-12) from rest and from the last trajectory of every run. Reported: the peak of f over the run relative to its start (a spike), and the
@@ -51,8 +52,8 @@ class Problem:
     def initial(self) -> torch.Tensor:
         return self.q0.expand(1, self.knots, self.robot.dof).clone()
 
-    def loss(self, layer: bandprec.DynamicsLayer, q: torch.Tensor) -> torch.Tensor:
-        q_out, losses = layer(q, self.q0.expand(1, self.robot.dof))
+    def loss(self, layer: bandprec.DynamicsLayer, q: torch.Tensor, memory: bandprec.StepMemory | None = None) -> torch.Tensor:
+        q_out, losses = layer(q, self.q0.expand(1, self.robot.dof), memory=memory)
         task = self.alpha * (self.kin.position(q_out[:, self.mid - 1], self.frame) - self.target).square().sum(-1)
         return (sum(w * losses[k] for k, w in WEIGHTS.items()) + task).sum()
 
@@ -74,13 +75,14 @@ class Problem:
     def sgd(self, lr: float, **layer_options: object) -> tuple[np.ndarray, np.ndarray]:
         """f at every step of plain SGD on q (NaN from a failure on), and the last q."""
         layer = bandprec.DynamicsLayer(self.robot, dt=0.008, **layer_options)
+        memory = layer.new_memory()  # the per-instance loop's own state: radii and secant pairs
         q = torch.nn.Parameter(self.initial())
         opt = torch.optim.SGD([q], lr=lr)
         history = np.full(STEPS + 1, np.nan)
         for k in range(STEPS):
             opt.zero_grad()
             try:
-                total = self.loss(layer, q)
+                total = self.loss(layer, q, memory)
                 history[k] = float(total.detach())
                 if not math.isfinite(history[k]):
                     break

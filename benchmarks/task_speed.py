@@ -30,7 +30,8 @@ import pstats
 import torch
 
 import pinocchio as pin  # isort: skip (after torch: the user's order)
-from bandprec import ResidualContext, kernels
+from bandprec import ResidualContext
+from bandprec._native import kernels
 from bandprec.errors import CheckpointError
 from bandprec.tasks import load_task
 from bandprec.training.config import build_layer, resolve_config

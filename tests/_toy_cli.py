@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _toy import Toy, ToySchedule
 
 import bandprec
-from bandprec import atomic, rundir, runlog
 from bandprec.cli import main
+from bandprec.training import atomic, rundir, runlog
 
 _FILE_MODULES = {atomic, rundir, runlog}  # the modules that open the run's files
 

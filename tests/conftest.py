@@ -26,7 +26,7 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 def kernel_path(request: pytest.FixtureRequest) -> Iterator[str]:
     """Every test of a module that uses it (``pytestmark = pytest.mark.usefixtures("kernel_path")``) runs on
     both paths of bandprec._native.kernels: the compiled kernels and the Python reference (``BANDPREC_KERNELS``)."""
-    from bandprec import kernels  # noqa: PLC0415 (after the hypothesis profile is loaded)
+    from bandprec._native import kernels  # noqa: PLC0415 (after the hypothesis profile is loaded)
 
     if request.param == "compiled" and not kernels.available():
         pytest.skip(f"no compiled kernels: {kernels.why_unavailable()}")

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from bandprec import band
+from bandprec.linalg import band
 
 # every test on the compiled kernels and on the Python reference path (tests/conftest.py)
 pytestmark = pytest.mark.usefixtures("kernel_path")

@@ -8,7 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bandprec import band, kernels
+from bandprec._native import kernels
+from bandprec.linalg import band
 from bandprec.linalg.trust_region import trust_region_steps
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="bandprec._native._kernels is not built")

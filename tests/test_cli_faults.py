@@ -18,8 +18,8 @@ import torch
 from _toy import Toy
 
 import bandprec
-from bandprec import train as tr
 from bandprec.cli import main
+from bandprec.training import train as tr
 
 BIN = Path(sys.executable).with_name("bandprec")
 

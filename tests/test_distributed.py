@@ -17,7 +17,7 @@ import torch
 from _toy import Toy
 
 import bandprec
-from bandprec import train as tr
+from bandprec.training import train as tr
 from bandprec.training.distributed import Ranks
 from bandprec.training.sweep import expand_grid, sweep
 

@@ -28,8 +28,8 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import bandprec
-from bandprec import train as tr
 from bandprec.errors import CheckpointError, CorruptFileError
+from bandprec.training import train as tr
 from bandprec.training.config import TrainConfig
 from bandprec.training.rundir import FORMAT, load_checkpoint, load_run, save_atomic
 

@@ -43,7 +43,7 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, rule
 
 import bandprec
-from bandprec import train as tr
+from bandprec.training import train as tr
 from bandprec.training.rundir import RunDir, load_checkpoint
 
 WRAPPER = Path(__file__).resolve().with_name("_toy_cli.py")

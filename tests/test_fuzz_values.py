@@ -196,8 +196,8 @@ def test_dynamics_that_overflow_raise_floating_point_error_not_nan():
 def test_a_trajectory_whose_dynamics_overflow_stops_training_as_a_divergence(tmp_path, monkeypatch):
     from _toy import Toy, ToyNet
 
-    from bandprec import train as tr
     from bandprec.errors import DivergenceError
+    from bandprec.training import train as tr
 
     bandprec.register_task("toy", Toy)
     calls = {"n": 0}

@@ -13,7 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import bandprec
-from bandprec import dynamics, kernels, robots
+from bandprec._native import kernels
+from bandprec.model import dynamics, robots
 
 ROBOTS = {"ur10": robots.ur10(), "panda": robots.panda()}
 
@@ -78,7 +79,6 @@ def test_layer_gradients_agree_on_both_paths(monkeypatch, name):
         total.backward()
         return np.concatenate([np.stack([v.detach().numpy() for v in losses.values()]).ravel(), q.grad.numpy().ravel()])
 
-    layer._memory = None  # each backward on its own: no memory of the previous step
     assert_close(*both_paths(monkeypatch, robot, run))
 
 

@@ -8,7 +8,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bandprec import kernels, kinematics_kernels, robots
+from bandprec._native import kernels, kinematics_kernels
+from bandprec.model import robots
 from bandprec.model.kinematics import Kinematics
 
 ROBOTS = {"ur10": robots.ur10(), "panda": robots.panda()}

@@ -119,8 +119,8 @@ def test_no_package_holds_more_than_twelve_modules():
 
 
 def test_no_module_over_four_hundred_lines():
-    long = {str(p.relative_to(ROOT)): n for p in _modules().values() if (n := len(p.read_text().splitlines())) > MAX_LINES_PER_MODULE}
-    assert not long
+    lines = {str(p.relative_to(ROOT)): len(p.read_text().splitlines()) for p in _modules().values()}
+    assert not {name: n for name, n in lines.items() if n > MAX_LINES_PER_MODULE}
 
 
 @pytest.mark.parametrize("package", ["bandprec", "bandprec_catching"])

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from bandprec import stencil
+from bandprec.residuals import stencil
 
 SETTINGS = settings(max_examples=40, deadline=None)
 

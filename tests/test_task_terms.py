@@ -15,8 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import bandprec
-from bandprec import stencil
-from bandprec.residuals import ResidualContext
+from bandprec.residuals import ResidualContext, stencil
 from bandprec.residuals.frame_terms import time_knots
 
 DT = 0.008

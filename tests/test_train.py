@@ -12,7 +12,7 @@ import torch
 from _toy import Toy, ToySchedule
 
 import bandprec
-from bandprec import train as tr
+from bandprec.training import train as tr
 
 
 @pytest.fixture(autouse=True)

@@ -16,8 +16,8 @@ import torch
 from _toy import Toy
 
 import bandprec
-from bandprec import atomic
-from bandprec import train as tr
+from bandprec.training import atomic
+from bandprec.training import train as tr
 
 
 @pytest.fixture(autouse=True)

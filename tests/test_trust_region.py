@@ -15,7 +15,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
-from bandprec import band
+from bandprec.linalg import band
 from bandprec.linalg.trust_region import trust_region_steps
 
 # every test on the compiled kernels and on the Python reference path (tests/conftest.py)
@@ -236,8 +236,8 @@ def _reach(knots: int = 20, alpha: float = 1e3):
     q0 = torch.tensor([0.0, -1.2, 1.6, -1.97, -1.57, 0.0], dtype=torch.float64)
     target = kin.position(q0 + torch.tensor([0.5, 0.3, -0.3, 0.2, 0.3, 0.0], dtype=torch.float64), "tool0")
 
-    def loss(layer, q):
-        q_out, losses = layer(q, q0.expand(1, 6))
+    def loss(layer, q, memory=None):
+        q_out, losses = layer(q, q0.expand(1, 6), memory=memory)
         reach = alpha * (kin.position(q_out[:, -1], "tool0") - target).square().sum(-1)
         return (losses["torque"] + losses["torque_limit"] + 5 * losses["velocity_limit"] + reach).sum()
 
@@ -257,16 +257,17 @@ def test_plain_sgd_at_learning_rate_one_converges_with_the_defaults():
     q0, loss, fstar = _reach()
     for adaptive in (True, False):
         layer = bandprec.DynamicsLayer(ur10(), dt=DT, trust_region=bandprec.TrustRegion(adaptive=adaptive))
+        memory = layer.new_memory()
         q = torch.nn.Parameter(q0.expand(1, 20, 6).clone())
         opt = torch.optim.SGD([q], lr=1.0)
         history, pairs = [], 0
         for _ in range(60):
             opt.zero_grad()
-            total = loss(layer, q)
+            total = loss(layer, q, memory)
             history.append(float(total.detach()))
             total.backward()
             opt.step()
-            pairs = max(pairs, len(layer._memory._samples[0].pairs))
+            pairs = max(pairs, len(memory._samples[0].pairs))
         final = float(loss(layer, q.detach()))
         assert max(history) <= 10 * history[0]  # no spike either way
         if adaptive:
@@ -281,13 +282,14 @@ def test_the_memory_learns_nothing_when_samples_change():
     the initial radius and no curvature."""
     q0, loss, _ = _reach(knots=8)
     layer = bandprec.DynamicsLayer(ur10(), dt=DT)
+    memory = layer.new_memory()
     net = torch.nn.Linear(3, 8 * 6).double()
     for step in range(4):
         x = torch.rand(3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(step))
         q = q0 + 0.01 * net(x).view(3, 8, 6)
-        q_out, losses = layer(q, q0.expand(3, 6))
+        q_out, losses = layer(q, q0.expand(3, 6), memory=memory)
         (losses["torque"] + (q_out**2).sum((1, 2))).sum().backward()
-        assert all(not s.pairs and s.radius == layer.trust_region.radius * np.sqrt(8) for s in layer._memory._samples)
+        assert all(not s.pairs and s.radius == layer.trust_region.radius * np.sqrt(8) for s in memory._samples)
 
 
 def test_a_step_that_would_cross_a_velocity_limit_unseen_is_checked():

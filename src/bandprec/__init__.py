@@ -3,25 +3,21 @@
 The robot dynamics block (:class:`DynamicsLayer`) returns the dynamic losses and a copy
 of the trajectory; its backward multiplies the whole gradient by the inverse of the
 banded Gauss–Newton matrix of the dynamic loss (Hasselbring, Frese, Röfer, Sec. 4).
+
+Importing bandprec changes nothing outside it: no environment variable, no allocator setting. The
+allocator tuning that makes a backward ≈ 1.5 × faster is the explicit call :func:`keep_freed_memory`
+(the ``bandprec`` command makes it; docs/layer.md, "Memory").
 """
-
-import os as _os
-import sys as _sys
-
-# Idle OpenMP threads (PyTorch's, Pinocchio's) otherwise spin for milliseconds after each
-# parallel region and steal cores. OpenMP reads this once, when torch or pinocchio is first
-# imported: so only then, and only unless set. The layer does not depend on it (its torch
-# products run on one thread, the compiled kernels use no OpenMP); the rest of a step may.
-if "torch" not in _sys.modules and "pinocchio" not in _sys.modules:
-    _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from bandprec import errors, layer, linalg, model, residuals, tasks, training
 from bandprec._compat import install_aliases as _install_aliases
 from bandprec._native import kernels, memory
+from bandprec._native.memory import keep_freed_memory
 from bandprec.errors import BandprecError, CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError
 from bandprec.layer import workers
 from bandprec.layer.backward import StartGradient
 from bandprec.layer.dynamics_layer import DynamicsLayer
+from bandprec.layer.step_memory import StepMemory
 from bandprec.linalg import band
 from bandprec.linalg.band import NotPositiveDefiniteError
 from bandprec.linalg.trust_region import TrustRegion
@@ -39,8 +35,6 @@ from bandprec.tasks.schedule import Schedule
 from bandprec.tasks.task import Task, Trajectory
 
 _install_aliases()
-memory.keep_freed_memory()
-
 __version__ = "0.1.0"
 
 __all__ = [
@@ -62,6 +56,7 @@ __all__ = [
     "Schedule",
     "Solution",
     "StartGradient",
+    "StepMemory",
     "Task",
     "TerminalBraking",
     "TorqueEffort",
@@ -75,6 +70,7 @@ __all__ = [
     "default_residuals",
     "dynamics",
     "errors",
+    "keep_freed_memory",
     "kernels",
     "layer",
     "linalg",

@@ -22,6 +22,7 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
+from bandprec._native.memory import keep_freed_memory
 from bandprec.errors import BandprecError, CommandError, ConfigError
 
 __all__ = ["CommandError", "main"]
@@ -282,6 +283,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("bandprec: interrupted", file=sys.stderr)
         return 130
     args.argv = list(sys.argv[1:] if argv is None else argv)
+    keep_freed_memory()  # the command's own process: a backward ≈ 1.5 × faster (bandprec._native.memory)
     try:
         code = int(args.func(args) or 0)
         sys.stdout.flush()  # here, not at exit: a closed pipe then raises where it is handled

@@ -23,16 +23,13 @@ import numpy as np
 import torch
 
 from bandprec.layer.backward import Backward, gives_gradient
-from bandprec.layer.step_memory import low_rank_curvature
+from bandprec.layer.step_memory import low_rank_curvature, next_radius
 from bandprec.linalg.trust_region import trust_region_steps
 from bandprec.model.robot import Robot
 from bandprec.residuals.base import Residual
-from bandprec.residuals.dynamics_terms import default_residuals
+from bandprec.residuals.dynamics_terms import PAPER_DYNAMICS_WEIGHTS, default_residuals
 
 __all__ = ["Solution", "solve"]
-
-#: The weights of the paper's dynamics terms (Sec. 5.4).
-PAPER_WEIGHTS = {"torque": 1.0, "torque_limit": 1.0, "velocity_limit": 5.0}
 
 
 @dataclass
@@ -89,7 +86,7 @@ def solve(
     unknown = sorted(set(weights) - set(names))
     if unknown:
         raise ValueError(f"weights for unknown terms {unknown}; the terms are {names}")
-    w = np.array([[float(weights.get(n, PAPER_WEIGHTS.get(n, 1.0))) for n in names]] * bsz)
+    w = np.array([[float(weights.get(n, PAPER_DYNAMICS_WEIGHTS.get(n, 1.0))) for n in names]] * bsz)
     if (w < 0).any() or not np.isfinite(w).all():
         raise ValueError(f"weights must be finite and non-negative, got {dict(zip(names, w[0]))}")
     if any(not gives_gradient(t) for t in terms) and task_loss is None:
@@ -137,7 +134,7 @@ def solve(
         rho = np.where(predicted > 0, (f - f_new) / np.where(predicted > 0, predicted, 1.0), -1.0)
         accept = (f_new < f) & ~converged & np.isfinite(f_new)
         norm_s = np.linalg.norm(s, axis=1)
-        radius_b = np.where(rho < 0.25, 0.25 * norm_s, np.where((rho > 0.75) & steps.bounded, 2.0 * radius_b, radius_b))
+        radius_b = next_radius(radius_b, rho, norm_s, steps.bounded, floor=1e-14 * np.sqrt(knots), ceiling=np.inf)
         radius_b = np.maximum(radius_b, 1e-14 * np.sqrt(knots))
         for b in np.flatnonzero(accept):
             if g_task is not None and memory:

@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import bandprec
-from bandprec import train as tr
+from bandprec.training import train as tr
 
 floats = st.floats(-5, 5, allow_nan=False)
 

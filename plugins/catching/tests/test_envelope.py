@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 from bandprec_catching import SceneConfig, loss
-from bandprec_catching import envelope as env
-from bandprec_catching import simulation as sim_
 from bandprec_catching.ball import sample_throws
+from bandprec_catching.physics import envelope as env
+from bandprec_catching.physics import simulation as sim_
 from bandprec_catching.physics.contact import contact_model
 from bandprec_catching.plan.planner import Catcher
 from hypothesis import given, settings

@@ -161,7 +161,7 @@ def test_weights_that_do_not_fit_the_options_are_named_in_full(tmp_path, capsys)
 @pytest.fixture(scope="module")
 def reaching_run(tmp_path_factory):
     pytest.importorskip("bandprec_reaching")
-    from bandprec import train as tr
+    from bandprec.training import train as tr
 
     run = tmp_path_factory.mktemp("reaching") / "run"
     config = tr.resolve_config({"task": "reaching", "steps": 1, "workers": 0, "task_options": {"knots": 4, "hidden": 4}})

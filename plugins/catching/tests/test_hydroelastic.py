@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 import torch
 from bandprec_catching import SceneConfig, sample_throws
-from bandprec_catching import simulation as sim_
+from bandprec_catching.physics import simulation as sim_
 from bandprec_catching.physics.driver import BatKinematics
 from bandprec_catching.plan.planner import Catcher
 from scipy.spatial.transform import Rotation
 
 pytest.importorskip("pydrake")  # a fallback only: make install puts Drake in (the drake extra)
 
-from bandprec_catching import hydroelastic as hx  # noqa: E402
+from bandprec_catching.physics import hydroelastic as hx  # noqa: E402
 
 SCENE = SceneConfig()
 

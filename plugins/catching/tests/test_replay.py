@@ -10,8 +10,8 @@ import pytest
 
 pytest.importorskip("meshcat", reason="the HTML replay needs the optional meshcat package (pip install 'bandprec[viz]')")
 
-from bandprec_catching import replay as rp
 from bandprec_catching.collisions import MOUNT_SIZE
+from bandprec_catching.pictures import replay as rp
 from bandprec_catching.plan.planner import Catcher
 
 from bandprec import viewer

@@ -10,8 +10,8 @@ import pinocchio as pin
 import pytest
 import torch
 from bandprec_catching import SceneConfig, sample_throws, scene
-from bandprec_catching import simulation as sim_
 from bandprec_catching.cli import add, add_simulate  # noqa: F401  (entry points must import)
+from bandprec_catching.physics import simulation as sim_
 from bandprec_catching.plan.planner import Catcher
 from PIL import Image
 from scipy.spatial.transform import Rotation

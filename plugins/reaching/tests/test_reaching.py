@@ -9,7 +9,7 @@ import torch
 from bandprec_reaching import BOX, START, Reaching
 
 import bandprec
-from bandprec import train as tr
+from bandprec.training import train as tr
 
 
 def test_registered_through_entry_point():

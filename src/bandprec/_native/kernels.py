@@ -24,11 +24,11 @@ from typing import Any
 import numpy as np
 import pinocchio as pin  # loads libpinocchio_default, which the extension links (before it is imported)
 
-from bandprec.model.robot import Robot
+from bandprec.model.robot import JOINT_TYPES, Robot
 
 __all__ = [
     "CHECK_TOLERANCE", "JOINT_TYPES", "KernelError", "available", "compiled_band", "default_threads", "disagreement",
-    "kernel", "mode", "threads", "use_compiled", "why_unavailable",
+    "kernel", "mode", "threads", "usable_cores", "use_compiled", "why_unavailable",
 ]
 
 try:
@@ -45,11 +45,6 @@ else:
         )
         _kernels = None
 
-#: Pinocchio joint short names → the kernel's joint type codes (enum JointType in csrc/common.hpp).
-JOINT_TYPES: dict[str, int] = {
-    "JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2, "JointModelRevoluteUnaligned": 3,
-    "JointModelPX": 4, "JointModelPY": 5, "JointModelPZ": 6, "JointModelPrismaticUnaligned": 7,
-}
 #: Agreement the kernel must reach with the Python model on its check states, relative to their scale.
 CHECK_TOLERANCE = 1e-12
 
@@ -66,6 +61,11 @@ def mode() -> str:
     return value
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS tells it), at least 1."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
 def default_threads() -> int:
     """Threads of the kernels (and of ``rneaInParallel`` on the Python path): ``BANDPREC_THREADS`` if set,
     else the number of usable cores (data-parallel ranks set ``BANDPREC_THREADS`` to their share)."""
@@ -78,7 +78,7 @@ def default_threads() -> int:
         if n < 1:
             raise ValueError(f"BANDPREC_THREADS must be a positive integer, got {env!r}")
         return n
-    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    return usable_cores()
 
 
 def threads(value: int | None) -> int:
@@ -115,7 +115,7 @@ def _model_arrays(model: pin.Model) -> dict[str, np.ndarray] | str:
             return f"joint {model.names[j]!r} has the type {shortname}, which the compiled kernels do not support"
         i = j - 1
         out["parents"][i] = model.parents[j]
-        out["types"][i] = JOINT_TYPES[shortname]
+        out["types"][i] = JOINT_TYPES[shortname].code
         if shortname.endswith("Unaligned"):
             out["axes"][i] = np.asarray(joint.extract().axis, dtype=np.float64).reshape(3)
         placement, inertia = model.jointPlacements[j], model.inertias[j]

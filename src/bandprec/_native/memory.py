@@ -6,8 +6,10 @@ it in again: ≈ 4 300 page faults per B = 16, T = 225 UR10 forward + backward, 
 without them on the development machine (docs/layer.md, "Memory"; ``python tests/test_memory.py``).
 :func:`keep_freed_memory` raises glibc's thresholds (``mallopt``): allocations up to 32 MB come
 from the heap (glibc's own dynamic limit) and up to 256 MB of freed heap is kept per malloc arena
-(threads may have arenas of their own). It is called when bandprec is imported, unless
-``BANDPREC_KEEP_MEMORY=0``; elsewhere than glibc it does nothing.
+(threads may have arenas of their own). It changes the whole process's allocator, so importing
+bandprec does not call it: the ``bandprec`` command does, and a program of one's own calls
+``bandprec.keep_freed_memory()`` once (``BANDPREC_KEEP_MEMORY=0`` makes the call do nothing); elsewhere than
+glibc it does nothing.
 """
 
 from __future__ import annotations

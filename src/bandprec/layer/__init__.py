@@ -9,5 +9,6 @@ from __future__ import annotations
 
 from bandprec.layer.backward import StartGradient
 from bandprec.layer.dynamics_layer import DynamicsLayer
+from bandprec.layer.step_memory import StepMemory
 
-__all__ = ["DynamicsLayer", "StartGradient"]
+__all__ = ["DynamicsLayer", "StartGradient", "StepMemory"]

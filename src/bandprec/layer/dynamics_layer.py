@@ -23,14 +23,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from bandprec.linalg import band
 from bandprec.layer.backward import Backward, Job, Result, StartGradient, check_dt, gives_gradient
+from bandprec.layer.step_memory import StepMemory
+from bandprec.layer.workers import BatchWorkers, check_workers
+from bandprec.linalg import band
+from bandprec.linalg.trust_region import TrustRegion
+from bandprec.model.robot import Robot
 from bandprec.residuals.base import Residual, ResidualContext
 from bandprec.residuals.dynamics_terms import default_residuals
-from bandprec.model.robot import Robot
-from bandprec.layer.step_memory import StepMemory
-from bandprec.linalg.trust_region import Steps, TrustRegion
-from bandprec.layer.workers import BatchWorkers, check_workers
 
 __all__ = ["DynamicsLayer", "StartGradient"]
 
@@ -38,7 +38,8 @@ __all__ = ["DynamicsLayer", "StartGradient"]
 class _DynamicsFunction(torch.autograd.Function):
     @staticmethod
     def forward(
-        ctx: Any, q: torch.Tensor, q_start: torch.Tensor, layer: DynamicsLayer, data: dict[str, np.ndarray]
+        ctx: Any, q: torch.Tensor, q_start: torch.Tensor, layer: DynamicsLayer, data: dict[str, np.ndarray],
+        memory: StepMemory | None,
     ) -> tuple[torch.Tensor, ...]:
         spec = layer._spec
         # the forward's own copies: q changed in place before the backward must not change its gradient
@@ -47,7 +48,7 @@ class _DynamicsFunction(torch.autograd.Function):
             residuals = spec.residuals(rctx)
             losses = spec.losses(residuals)
         _check_losses(losses, spec.names)
-        ctx.state = (layer, rctx, residuals)
+        ctx.state = (layer, rctx, residuals, memory)
         ctx.plan = None  # the step memory's plan of the first backward, which a second one reuses
         ctx.device = q.device
         return (q.clone(),) + tuple(torch.from_numpy(loss).to(q.device) for loss in losses)
@@ -55,7 +56,7 @@ class _DynamicsFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, grad_q: torch.Tensor, *grad_losses: torch.Tensor) -> tuple[Any, ...]:
-        layer, rctx, residuals = ctx.state
+        layer, rctx, residuals, memory = ctx.state
         weights = torch.stack([g.detach().to("cpu", torch.float64) for g in grad_losses], dim=1).numpy()  # [B, K]
         _check_weights(weights, layer.names)
         task = grad_q.detach().to("cpu", torch.float64).numpy()
@@ -63,11 +64,11 @@ class _DynamicsFunction(torch.autograd.Function):
             raise ValueError("the gradient reaching q_out (the task loss) is not finite")
         job = Job(rctx.q, rctx.q_start, weights, task, bool(ctx.needs_input_grad[1]), rctx.data)
         with _overflow_checked():
-            result, ctx.plan = layer._gradients(rctx, residuals, job, ctx.plan)
+            result, ctx.plan = layer._gradients(rctx, residuals, job, memory, ctx.plan)
         _check_gradients(result)
         grad_q_t = torch.from_numpy(result.grad).to(ctx.device)
         grad_s_t = None if result.grad_start is None else torch.from_numpy(result.grad_start).to(ctx.device)
-        return grad_q_t, grad_s_t, None, None
+        return grad_q_t, grad_s_t, None, None, None
 
 
 def _overflow_checked() -> np.errstate:
@@ -176,14 +177,8 @@ class DynamicsLayer(nn.Module):
         self._spec = Backward(
             robot, float(dt), residuals, float(damping), start_gradient, bool(precondition), threads, trust_region
         )
-        self._memory = (
-            None if trust_region is None or not precondition
-            else StepMemory(memory=trust_region.memory, adaptive=trust_region.adaptive)
-        )
         self.workers = int(workers)
         self._pool = BatchWorkers(self._spec, self.workers) if self.workers else None
-        #: The trust-region steps of the last backward (λ_b, whether the region bounded them), or None.
-        self.last_steps: Steps | None = None
 
     robot = property(lambda self: self._spec.robot, doc="The robot.")
     dt = property(lambda self: self._spec.dt, doc="Knot spacing ΔT in seconds.")
@@ -191,6 +186,12 @@ class DynamicsLayer(nn.Module):
     start_gradient = property(lambda self: self._spec.start_gradient, doc="See :data:`StartGradient`.")
     precondition = property(lambda self: self._spec.precondition, doc="Whether the backward applies H⁻¹.")
     trust_region = property(lambda self: self._spec.trust_region, doc="The step control (None: fixed damping).")
+
+    def new_memory(self) -> StepMemory:
+        """A fresh :class:`StepMemory` with this layer's trust-region settings, for a loop that optimizes the same
+        samples' trajectories step after step (a per-instance problem): pass it to every call as ``memory=``."""
+        tr = self._spec.trust_region
+        return StepMemory() if tr is None else StepMemory(memory=tr.memory, adaptive=tr.adaptive)
 
     @property
     def names(self) -> list[str]:
@@ -208,19 +209,27 @@ class DynamicsLayer(nn.Module):
         return max(len(t.offsets) for t in self._spec.terms) * self.robot.dof - 1
 
     def forward(
-        self, q: torch.Tensor, q_start: torch.Tensor, data: Mapping[str, torch.Tensor | np.ndarray] | None = None
+        self, q: torch.Tensor, q_start: torch.Tensor, data: Mapping[str, torch.Tensor | np.ndarray] | None = None,
+        *, memory: StepMemory | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """``q`` ``[B, T, D]`` (q_1..q_T), ``q_start`` ``[B, 2, D]`` (q_{-1}, q_0) or ``[B, D]`` (at rest).
 
         ``data``: per-sample task data for task residual terms (``[B, ...]`` each, e.g. a target
         and a time for :class:`bandprec.FramePosition`); it receives no gradient.
+        ``memory``: the caller's :class:`StepMemory` (:meth:`new_memory`), which the backward reads and updates:
+        the per-sample radii and task curvature of a per-instance loop, and the steps of the last backward
+        (``memory.last_steps``). Without one, every backward starts from the initial radius and H alone (what
+        training a network gets anyway: its samples never move along their own steps); the layer itself keeps
+        nothing across calls, so one layer may serve several threads.
         Returns ``(q_out, losses)``: ``q_out`` equals ``q`` and must be what the task loss
         uses; ``losses[name]`` is the unweighted loss ½ Σ_t ‖r_t‖² of each term, ``[B]``
         (0 for a curvature-only term, whose weight only scales its curvature in H).
         """
         q_start = self._check_input(q, q_start)
         arrays = self._check_data(data, q.shape[0])
-        outputs = _DynamicsFunction.apply(q, q_start, self, arrays)
+        if memory is not None and not isinstance(memory, StepMemory):
+            raise TypeError(f"memory must be a bandprec.StepMemory (layer.new_memory()) or None, got {type(memory).__name__}")
+        outputs = _DynamicsFunction.apply(q, q_start, self, arrays, memory)
         return outputs[0], dict(zip(self._spec.names, outputs[1:]))
 
     @staticmethod
@@ -264,28 +273,28 @@ class DynamicsLayer(nn.Module):
         return q_start
 
     def _gradients(
-        self, rctx: ResidualContext, residuals: list[np.ndarray], job: Job, plan: tuple | None = None
+        self, rctx: ResidualContext, residuals: list[np.ndarray], job: Job, memory: StepMemory | None,
+        plan: tuple | None = None,
     ) -> tuple[Result, tuple | None]:
-        """The backward of the batch: the step memory's radii and curvature in, its record out; and the plan.
+        """The backward of the batch: the caller's step memory's radii and curvature in, its record out; and the plan.
 
         ``plan``: the (radius, low_rank, taken) of an earlier backward through the same forward. A
         second backward reuses it and teaches the memory nothing, so that it gives the same result.
         """
-        if self._memory is None:
+        if memory is None or self._spec.trust_region is None or not self._spec.precondition:
             return self._backward(rctx, residuals, job), None
         again = plan is not None
         if not again:
             bsz = rctx.batch
             initial = self._spec.trust_region.radius * np.sqrt(rctx.q.shape[1])
-            plan = self._memory.plan(
+            plan = memory.plan(
                 rctx.q.reshape(bsz, -1), job.task.reshape(bsz, -1), self._spec.own_loss(residuals, job.weights),
                 job.weights, initial,
             )
         radius, low_rank, taken = plan
         result = self._backward(rctx, residuals, job._replace(radius=radius, low_rank=low_rank, taken=taken))
         if not again:
-            self._memory.record(result.steps, result.gradient_dot_step, result.radius)
-        self.last_steps = result.steps
+            memory.record(result.steps, result.gradient_dot_step, result.radius)
         return result, plan
 
     def _backward(self, rctx: ResidualContext, residuals: list[np.ndarray], job: Job) -> Result:

@@ -1,4 +1,9 @@
-"""What the layer learns about a sample across backward calls: its trust radius and the task's curvature.
+"""What a per-instance loop learns about its samples across backward calls: trust radii and the task's curvature.
+
+A :class:`StepMemory` is the caller's: the layer keeps nothing across calls, and reads and updates the memory
+passed to it (``layer(q, q_start, memory=m)``, ``m = layer.new_memory()``), the way an optimizer's state is
+passed. Without one every backward starts from the initial radius and H alone. :func:`next_radius` is the
+one radius rule, which :func:`bandprec.solve` follows too.
 
 H (eq. 14) holds the curvature of the dynamic loss only. When the layer sees a sample again
 after the optimizer moved that sample's trajectory along the very step the layer returned
@@ -17,8 +22,8 @@ per-instance problem), it knows the step taken and can measure two things:
   times the initial radius).
 
 In training a network no sample's trajectory moves along its own step (the samples change,
-and a weight update mixes them), so nothing is learned there: every step uses the initial
-radius and H alone, and the memory costs one comparison per sample.
+and a weight update mixes them), so nothing would be learned there: the trainer passes a fresh memory per
+step only to read the steps back (:attr:`StepMemory.last_steps`).
 """
 
 from __future__ import annotations
@@ -29,10 +34,21 @@ import numpy as np
 
 from bandprec.linalg.trust_region import Steps
 
-__all__ = ["StepMemory", "low_rank_curvature"]
+__all__ = ["StepMemory", "low_rank_curvature", "next_radius"]
 
 #: Relative tolerance of "the trajectory moved along the step returned for it".
 ALONG = 1e-6
+
+
+def next_radius(
+    radius: np.ndarray, rho: np.ndarray, step_norm: np.ndarray, bounded: np.ndarray, *, floor: float, ceiling: float
+) -> np.ndarray:
+    """The classical trust-region update of the radii ``[B]`` after steps of norm ``step_norm`` whose actual
+    decrease was ``rho`` times the predicted one: ρ < ¼ gives a quarter of the step (at least ``floor``),
+    ρ > ¾ on a ``bounded`` step doubles the radius (at most ``ceiling``), else it stays."""
+    shrink = np.maximum(0.25 * step_norm, floor)
+    grow = np.minimum(2.0 * radius, ceiling)
+    return np.where(rho < 0.25, shrink, np.where((rho > 0.75) & bounded, grow, radius))
 
 
 @dataclass
@@ -58,6 +74,9 @@ class StepMemory:
         self._last: dict[str, np.ndarray] | None = None
         self._now: dict[str, np.ndarray] = {}
         self._samples: list[_Sample] = []
+        #: The trust-region steps of the last backward that used this memory (λ_b, whether the region bounded
+        #: them), or None.
+        self.last_steps: Steps | None = None
 
     def reset(self) -> None:
         """Forget every sample."""
@@ -96,6 +115,7 @@ class StepMemory:
     def record(self, steps: Steps, gradient_dot_step: np.ndarray, radius: np.ndarray) -> None:
         """Keep this batch's steps (call after :meth:`plan`, with the steps it led to and the radii
         they were finally solved with, which the layer may have lowered)."""
+        self.last_steps = steps
         self._last = {**self._now, "s": steps.steps.copy(), "gs": np.asarray(gradient_dot_step, dtype=np.float64),
                       "curv": steps.curvature.copy()}
         for sample, r in zip(self._samples, radius):
@@ -116,12 +136,12 @@ class StepMemory:
         predicted = -c * last["gs"][b] + 0.5 * c * c * last["curv"][b]
         rho = actual / predicted if predicted < 0 else -1.0
         norm_s = float(np.sqrt(ss))
-        if abs(predicted) <= 1e-12 * max(abs(dyn), 1e-300):  # converged: ρ would be rounding noise
-            pass
-        elif rho < 0.25:  # the model failed over this step: a quarter of it next time
-            sample.radius = max(0.25 * norm_s, 1e-12 * self.radius)
-        elif rho > 0.75 and norm_s >= 0.8 * sample.radius:  # it held, and the region bounded the step
-            sample.radius = min(2.0 * sample.radius, self.max_radius)
+        if abs(predicted) > 1e-12 * max(abs(dyn), 1e-300):  # else converged: ρ would be rounding noise
+            bounded = norm_s >= 0.8 * sample.radius  # the region bounded the step
+            sample.radius = float(next_radius(
+                np.float64(sample.radius), np.float64(rho), np.float64(norm_s), np.bool_(bounded),
+                floor=1e-12 * self.radius, ceiling=self.max_radius,
+            ))
         if self.memory and float(d @ y) > 1e-12 * nd * float(np.linalg.norm(y)):
             sample.pairs = (sample.pairs + [(d, y)])[-self.memory :]
 

@@ -27,7 +27,6 @@ import numbers
 import os
 import pickle
 import selectors
-import struct
 import subprocess
 import sys
 import time
@@ -38,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from bandprec.errors import BandprecError
+from bandprec.layer._worker import HEADER
 
 __all__ = ["MAX_WORKERS", "TIMEOUT", "BatchWorkers", "WorkerError", "check_workers", "max_workers"]
 
@@ -48,7 +48,7 @@ TIMEOUT: float | None = 3600.0
 #: The most helper processes a pool may have, unless the machine has more CPUs (:func:`max_workers`).
 MAX_WORKERS = 64
 
-_HEADER = struct.Struct(">QQ")  # request number, length of the pickled message that follows
+_HEADER = HEADER  # the helper's own framing (bandprec.layer._worker): request number, message length
 _CHUNK = 1 << 20
 
 

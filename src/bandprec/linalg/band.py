@@ -28,6 +28,7 @@ __all__ = [
     "gradient",
     "lower_band",
     "matvec",
+    "one_torch_thread",
     "solve",
 ]
 
@@ -75,12 +76,12 @@ def _row_range(first: int, slot: int, rows: int, n: int) -> tuple[int, int]:
 
 
 @contextlib.contextmanager
-def _one_torch_thread() -> Iterator[None]:
-    """torch's intra-op threads set to one, and back: its small products gain nothing from a parallel region,
-    and each region leaves OpenMP threads spinning on the cores the rest of the backward needs (unless
+def one_torch_thread(when: bool = True) -> Iterator[None]:
+    """torch's intra-op threads set to one (if ``when``), and back: small products gain nothing from a parallel
+    region, and each region leaves OpenMP threads spinning on the cores the rest of the work needs (unless
     ``OMP_WAIT_POLICY=PASSIVE`` was set before torch loaded)."""
     before = torch.get_num_threads()
-    if before == 1:
+    if before == 1 or not when:
         yield
         return
     torch.set_num_threads(1)
@@ -97,11 +98,11 @@ def gauss_newton(stencils: Sequence[Stencil], n: int, *, threads: int | None = N
     views. Compiled (:func:`bandprec._native.kernels.compiled_band`): ``threads`` threads over the batch, rows
     of zero weight skipped (so a non-finite block of weight 0 adds nothing, where the reference gives NaN; the
     layer refuses non-finite knots before). Python reference: torch's batched products on one thread
-    (:func:`_one_torch_thread`).
+    (:func:`one_torch_thread`).
     """
     compiled = kernels.compiled_band()
     if compiled is None:
-        with _one_torch_thread():
+        with one_torch_thread():
             return _gauss_newton(stencils, n)
     bsz, d = _check(stencils, "weights")
     ab = np.zeros((bsz, n * d, max(blocks.shape[3] for blocks, _, _ in stencils) * d))

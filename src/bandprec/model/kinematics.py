@@ -30,21 +30,9 @@ import torch
 from torch import Tensor
 
 from bandprec._native import kernels, kinematics_kernels
-from bandprec.model.robot import Robot
+from bandprec.model.robot import JOINT_TYPES, Robot
 
 __all__ = ["Kinematics"]
-
-#: Pinocchio joint short names → (kind, fixed axis or None for an axis read from the joint).
-_JOINT_TYPES: dict[str, tuple[str, tuple[float, float, float] | None]] = {
-    "JointModelRX": ("revolute", (1.0, 0.0, 0.0)),
-    "JointModelRY": ("revolute", (0.0, 1.0, 0.0)),
-    "JointModelRZ": ("revolute", (0.0, 0.0, 1.0)),
-    "JointModelRevoluteUnaligned": ("revolute", None),
-    "JointModelPX": ("prismatic", (1.0, 0.0, 0.0)),
-    "JointModelPY": ("prismatic", (0.0, 1.0, 0.0)),
-    "JointModelPZ": ("prismatic", (0.0, 0.0, 1.0)),
-    "JointModelPrismaticUnaligned": ("prismatic", None),
-}
 
 
 @dataclass(frozen=True)
@@ -115,13 +103,13 @@ class Kinematics:
             jmodel = model.joints[index]
             name = str(model.names[index])
             shortname = str(jmodel.shortname())
-            if shortname not in _JOINT_TYPES:
-                supported = ", ".join(_JOINT_TYPES)
+            if shortname not in JOINT_TYPES:
+                supported = ", ".join(JOINT_TYPES)
                 raise ValueError(
                     f"joint {name!r} (index {index}) has the unsupported type {shortname}; "
                     f"Kinematics supports {supported}"
                 )
-            kind, fixed_axis = _JOINT_TYPES[shortname]
+            kind, fixed_axis, _ = JOINT_TYPES[shortname]
             if fixed_axis is None:
                 axis = np.array(jmodel.extract().axis, dtype=np.float64).reshape(3)
             else:

@@ -4,11 +4,33 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["Robot"]
+__all__ = ["JOINT_TYPES", "JointType", "Robot"]
+
+
+class JointType(NamedTuple):
+    """What the kinematics and the compiled kernels need of a Pinocchio joint type."""
+
+    kind: str  #: "revolute" or "prismatic"
+    axis: tuple[float, float, float] | None  #: the fixed axis, or None for one read from the joint
+    code: int  #: the compiled kernels' code (enum JointType in _native/csrc/common.hpp)
+
+
+#: The supported Pinocchio joint types (short names), the one table every path reads.
+JOINT_TYPES: dict[str, JointType] = {
+    "JointModelRX": JointType("revolute", (1.0, 0.0, 0.0), 0),
+    "JointModelRY": JointType("revolute", (0.0, 1.0, 0.0), 1),
+    "JointModelRZ": JointType("revolute", (0.0, 0.0, 1.0), 2),
+    "JointModelRevoluteUnaligned": JointType("revolute", None, 3),
+    "JointModelPX": JointType("prismatic", (1.0, 0.0, 0.0), 4),
+    "JointModelPY": JointType("prismatic", (0.0, 1.0, 0.0), 5),
+    "JointModelPZ": JointType("prismatic", (0.0, 0.0, 1.0), 6),
+    "JointModelPrismaticUnaligned": JointType("prismatic", None, 7),
+}
 
 
 def _vector(name: str, value: Sequence[float] | np.ndarray, joints: Sequence[str], *, positive: bool) -> np.ndarray:

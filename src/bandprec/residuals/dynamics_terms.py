@@ -10,7 +10,10 @@ import numpy as np
 from bandprec.residuals import stencil
 from bandprec.residuals.base import Residual, ResidualContext, RowScaled, clip, clip_derivative
 
-__all__ = ["TerminalBraking", "TorqueEffort", "TorqueLimit", "VelocityLimit", "default_residuals"]
+__all__ = ["PAPER_DYNAMICS_WEIGHTS", "TerminalBraking", "TorqueEffort", "TorqueLimit", "VelocityLimit", "default_residuals"]
+
+#: The paper's weights of the dynamics terms (Sec. 5.4): α_τ = 1, α_τ* = 1, α_q̇* = 5.
+PAPER_DYNAMICS_WEIGHTS: dict[str, float] = {"torque": 1.0, "torque_limit": 1.0, "velocity_limit": 5.0}
 
 
 class TorqueEffort:

@@ -21,13 +21,12 @@ from torch import nn
 from bandprec.errors import ConfigError
 from bandprec.model.robot import Robot
 from bandprec.residuals.base import Residual
+from bandprec.residuals.dynamics_terms import PAPER_DYNAMICS_WEIGHTS
 from bandprec.tasks.options import Option, option_problems
 from bandprec.tasks.schedule import Schedule
 
 __all__ = ["PAPER_DYNAMICS_WEIGHTS", "REMOVED_HOOKS", "Task", "TaskFactory", "Trajectory"]
 
-#: The paper's weights of the dynamics terms (Sec. 5.4): α_τ = 1, α_τ* = 1, α_q̇* = 5.
-PAPER_DYNAMICS_WEIGHTS: dict[str, float] = {"torque": 1.0, "torque_limit": 1.0, "velocity_limit": 5.0}
 
 
 @dataclass

@@ -34,7 +34,7 @@ def _default_workers() -> int:
     steps/s against 16.54 with one helper, docs/training.md); else one helper process on ≥ 2 cores."""
     if kernels.mode() != "python" and kernels.available():
         return 0
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = kernels.usable_cores()
     return 1 if cores >= 2 else 0
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from bandprec._native import kernels
 from bandprec.errors import BandprecError
 
 __all__ = ["PeerFailure", "Ranks", "joined", "process_group", "rank_environment", "ranks"]
@@ -174,7 +175,7 @@ def process_group() -> Iterator[Ranks]:
         yield ranks()
         return
     if "BANDPREC_THREADS" not in os.environ:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        cores = kernels.usable_cores()
         os.environ["BANDPREC_THREADS"] = str(max(1, cores // max(1, env["LOCAL_WORLD_SIZE"])))
     _die_with_parent()
     backend = os.environ.get("BANDPREC_DIST_BACKEND") or ("nccl" if torch.cuda.is_available() else "gloo")

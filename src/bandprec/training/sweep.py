@@ -23,6 +23,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from bandprec._native import kernels
 from bandprec.errors import ConfigError
 from bandprec.training.atomic import write_atomic
 from bandprec.training.config import load_config
@@ -133,7 +134,7 @@ def sweep(task: str, base: Mapping[str, Any], grid: Mapping[str, Sequence[Any]],
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = expand_grid({"workers": 0, **base, "task": task}, grid)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = kernels.usable_cores()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("BANDPREC_THREADS", str(max(1, cores // nproc)))
     rows: dict[str, dict[str, Any]] = {}

@@ -330,7 +330,9 @@ def _train_step(
         problem = f"the model's trajectory became non-finite at step {n}"
     else:
         try:
-            q_out, dyn = layer(trajectory.q, trajectory.q_start, data=trajectory.extras)
+            # a fresh memory: the samples change every step, so it learns nothing; it hands the steps back
+            memory = layer.new_memory()
+            q_out, dyn = layer(trajectory.q, trajectory.q_start, data=trajectory.extras, memory=memory)
         except FloatingPointError as exc:  # finite, but so far out that the dynamics overflow
             problem = f"training diverged at step {n}: {exc}"
     problem = ranks.first(problem)
@@ -370,7 +372,7 @@ def _train_step(
     row = {"total": value}
     row.update({k: means[k] for k in terms if k not in layer.curvature_only})
     row.update({f"w_{k}": float(w) for k, w in weights.items()})
-    steps = layer.last_steps
+    steps = memory.last_steps
     if steps is not None:  # the step control: how many samples the trust region bounded, and their damping
         bounded, damping = ranks.concatenate(batch, steps.bounded, steps.damping)
         row["step_bounded"] = float(bounded.mean())

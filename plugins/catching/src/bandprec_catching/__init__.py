@@ -23,7 +23,7 @@ OLD_NAMES = {
         "networks": "plan.networks", "inference": "plan.inference", "refinement": "plan.refinement",
         "planner": "plan.planner", "contact": "physics.contact", "driver": "physics.driver",
         "simulation": "physics.simulation", "hydroelastic": "physics.hydroelastic", "envelope": "physics.envelope",
-        "replay": "pictures.replay", "pictures": "pictures.figures",
+        "replay": "pictures.replay",
     }.items()
 }
 _install_aliases(OLD_NAMES)

@@ -19,7 +19,7 @@ import numpy as np
 import pinocchio as pin
 import torch
 
-from bandprec import metrics
+from bandprec.tasks import metrics
 from bandprec.training.plots import pyplot, save_figure
 from bandprec_catching.ball import carried_push, flight
 from bandprec_catching.physics.simulation import joint_path

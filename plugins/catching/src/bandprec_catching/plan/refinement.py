@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from bandprec import Trajectory
+from bandprec.linalg.band import one_torch_thread
 from bandprec_catching.geometry import CatchGeometry, HasGeometry, geometry_of
 from bandprec_catching.interpolation import at_time, joint_path
 
@@ -39,15 +40,9 @@ METHODS: tuple[str, ...] = ("none", "network", "kinematic", "both")
 SMALL_BATCH = 32
 
 
-@contextlib.contextmanager
-def _threads_for(batch: int) -> Iterator[None]:
-    threads = torch.get_num_threads()
-    if batch <= SMALL_BATCH and threads > 1:
-        torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
+def _threads_for(batch: int) -> contextlib.AbstractContextManager[None]:
+    """One torch thread for a small batch (:data:`SMALL_BATCH`)."""
+    return one_torch_thread(batch <= SMALL_BATCH)
 
 
 def network_passes(
