@@ -49,18 +49,9 @@ class Toy(Task):
     default_train = {"steps": 4, "workers": 0, "lr": 1e-4, "checkpoint_every": 2}
 
     def __init__(self, **options):
-        super().__init__(**options)
-        self._robot = bandprec.model.robots.ur10()
-        self.kin = bandprec.Kinematics(self._robot)
+        super().__init__(bandprec.model.robots.ur10(), 0.008, **options)
+        self.kin = bandprec.Kinematics(self.robot)
         self.last_schedule: ToySchedule | None = None
-
-    @property
-    def robot(self):
-        return self._robot
-
-    @property
-    def dt(self):
-        return 0.008
 
     def sample(self, batch, generator):
         return torch.tensor([0.8, 0.1, 0.4], dtype=torch.float64) + 0.05 * torch.rand(

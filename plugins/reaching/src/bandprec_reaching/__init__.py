@@ -135,7 +135,7 @@ class Reaching(Task):
     term_units = {"position": "m²"}  # the orientation term compares unit vectors: no unit
 
     def __init__(self, **options: object) -> None:
-        super().__init__(**options)
+        super().__init__(**options)  # options first: they choose the robot (Task.robot reads self._robot)
         self.arm = ARMS[self.options["robot"]]
         self._robot = self.arm.robot()
         self.kinematics = Kinematics(self._robot)
@@ -151,14 +151,6 @@ class Reaching(Task):
         margin = float(self.options["sample_margin"])
         self.sample_low = self.low - margin * (self.high - self.low)
         self.sample_high = self.high + margin * (self.high - self.low)
-
-    @property
-    def robot(self) -> bandprec.Robot:
-        return self._robot
-
-    @property
-    def dt(self) -> float:
-        return 0.008
 
     @property
     def input_size(self) -> int:
