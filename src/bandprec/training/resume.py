@@ -1,7 +1,7 @@
 """Resuming a run: which config changes a resume may make, and the run directory's check before training.
 
 A resume continues a run with the numbers of an uninterrupted one; only ``steps``, ``lr``, ``lr_decay`` and
-``lr_decay_every`` may change (docs/plugins.md, "Resume"), each change recorded under ``changes`` in ``config.json``.
+``lr_decay_every`` may change (docs/runs.md, "Resume"), each change recorded under ``changes`` in ``config.json``.
 """
 
 from __future__ import annotations
