@@ -9,7 +9,7 @@ from typing import NamedTuple
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["JOINT_TYPES", "JointType", "Robot"]
+__all__ = ["JOINT_TYPES", "JointType", "Robot", "joint_configuration"]
 
 
 class JointType(NamedTuple):
@@ -58,9 +58,12 @@ class Robot:
     The model is copied; the armature (the paper's "additional torques proportional to
     the accelerations", Sec. 5.1) is written into the copy's ``model.armature``, so that
     Pinocchio's RNEA returns τ = RNEA(q, q̇, q̈) + armature ⊙ q̈ and its derivatives carry
-    M + diag(armature). Only models whose configuration and velocity spaces coincide
-    (nq = nv: revolute and prismatic joints) are supported, as the finite differences
-    of eqs. 5 and 6 act on q directly.
+    M + diag(armature). The finite differences of eqs. 5 and 6 act on joint angles and positions
+    directly, so every joint has one coordinate: revolute and prismatic joints as they are, and
+    continuous joints (Pinocchio's unbounded revolute joints, configuration (cos θ, sin θ)) as the
+    angle θ, :attr:`model` holding them as revolute joints of the same axis without position limits
+    (:meth:`configuration` maps angles back to the given model's configuration; its dynamics are the
+    same). Spherical, planar and free-flyer joints are refused, naming the joint.
     """
 
     def __init__(
@@ -71,17 +74,20 @@ class Robot:
         max_velocity: Sequence[float] | np.ndarray,
         armature: Sequence[float] | np.ndarray | None = None,
         name: str | None = None,
+        urdf: str | os.PathLike[str] | None = None,
     ) -> None:
         if not isinstance(model, pin.Model):
             raise ValueError(f"model must be a pinocchio.Model, got {type(model).__name__}")
-        if model.nq != model.nv:
-            raise ValueError(
-                f"the model has nq = {model.nq} but nv = {model.nv}; bandprec needs nq = nv "
-                "(revolute or prismatic joints only, no continuous, spherical or free-flyer joints)"
-            )
         if model.nv == 0:
             raise ValueError("the model has no degrees of freedom")
-        self.model: pin.Model = pin.Model(model)
+        continuous = _continuous_joints(model)
+        #: The model as given (continuous joints in Pinocchio's (cos θ, sin θ) form), for :meth:`configuration`.
+        self.source_model: pin.Model = pin.Model(model)
+        #: The names of the continuous joints: in :attr:`model` revolute joints of the same axis, without limits.
+        self.continuous_joints: tuple[str, ...] = tuple(model.names[i] for i in continuous)
+        self.model: pin.Model = _angle_model(model) if continuous else pin.Model(model)
+        #: The URDF the robot was loaded from (:meth:`from_urdf`), or None; the viewer finds the meshes there.
+        self.urdf: str | None = None if urdf is None else os.fspath(urdf)
         self.name: str = name or model.name or "robot"
         joints = self.joint_names
         self.max_torque: np.ndarray = _vector("max_torque", max_torque, joints, positive=True)
@@ -96,13 +102,16 @@ class Robot:
         cls,
         path: str | os.PathLike[str],
         *,
-        max_torque: Sequence[float] | np.ndarray,
-        max_velocity: Sequence[float] | np.ndarray,
+        max_torque: Sequence[float] | np.ndarray | None = None,
+        max_velocity: Sequence[float] | np.ndarray | None = None,
         armature: Sequence[float] | np.ndarray | None = None,
         locked_joints: Sequence[str] | Mapping[str, float] = (),
         name: str | None = None,
     ) -> Robot:
-        """Load a fixed-base robot from a URDF file.
+        """Load a fixed-base robot from a URDF file; the robot remembers it (:attr:`urdf`).
+
+        ``max_torque`` and ``max_velocity`` (τ*, q̇*) default to the URDF's effort and velocity limits (an error
+        names the joints where the URDF gives none).
 
         ``locked_joints`` names joints to remove (Pinocchio's ``buildReducedModel``), e.g. a
         gripper's fingers: a sequence locks them at 0 (or their lower limit where 0 lies
@@ -118,7 +127,19 @@ class Robot:
             raise ValueError(f"{path} is not a valid URDF file: {str(exc).splitlines()[0]}") from None
         if locked_joints:
             model = _reduced(model, locked_joints)
-        return cls(model, max_torque=max_torque, max_velocity=max_velocity, armature=armature, name=name)
+        if max_torque is None:
+            max_torque = _urdf_limit(model, "effortLimit", "effort", "max_torque", path)
+        if max_velocity is None:
+            max_velocity = _urdf_limit(model, "velocityLimit", "velocity", "max_velocity", path)
+        return cls(model, max_torque=max_torque, max_velocity=max_velocity, armature=armature, name=name, urdf=path)
+
+    def configuration(self, q: np.ndarray) -> np.ndarray:
+        """Joint coordinates ``[..., D]`` (angles for continuous joints) as configurations of the given model
+        (:attr:`source_model`, ``[..., nq]``: (cos θ, sin θ) for a continuous joint)."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape[-1:] != (self.dof,):
+            raise ValueError(f"q must have {self.dof} joint coordinates in its last axis, got shape {q.shape}")
+        return joint_configuration(self.source_model, q)
 
     @property
     def dof(self) -> int:
@@ -155,12 +176,24 @@ class Robot:
         return state
 
     def __setstate__(self, state: dict) -> None:
+        state.setdefault("source_model", state["model"])  # a robot pickled before continuous joints and URDFs
+        state.setdefault("continuous_joints", ())
+        state.setdefault("urdf", None)
         self.__dict__.update(state)
         self.data = self.model.createData()
         self._pool = None
 
     def __repr__(self) -> str:
         return f"Robot({self.name!r}, dof={self.dof})"
+
+
+def _urdf_limit(model: pin.Model, attr: str, tag: str, argument: str, path: str) -> np.ndarray:
+    """The URDF's limits ``attr`` per velocity coordinate, checked to be positive and finite for every joint."""
+    limit = np.array(getattr(model, attr), dtype=np.float64)
+    bad = [model.names[i] for i in range(1, model.njoints) if not 0 < limit[model.joints[i].idx_v] < np.inf]
+    if bad:
+        raise ValueError(f"{path} gives no {tag} limit for the joints {bad}: pass {argument}=")
+    return limit
 
 
 def _reduced(model: pin.Model, locked: Sequence[str] | Mapping[str, float]) -> pin.Model:
@@ -175,12 +208,85 @@ def _reduced(model: pin.Model, locked: Sequence[str] | Mapping[str, float]) -> p
     for joint, value in positions.items():
         jid = model.getJointId(joint)
         jmodel = model.joints[jid]
-        if jmodel.nq != 1:
-            raise ValueError(f"cannot lock joint {joint!r}: only one-degree-of-freedom joints can be locked")
         i = jmodel.idx_q
-        low, high = model.lowerPositionLimit[i], model.upperPositionLimit[i]
-        q[i] = float(np.clip(0.0, low, high)) if value is None else float(value)
+        if jid in _continuous_joints(model):  # at an angle: (cos, sin)
+            angle = 0.0 if value is None else float(value)
+            q[i : i + 2] = np.cos(angle), np.sin(angle)
+        elif jmodel.nq != 1:
+            raise ValueError(f"cannot lock joint {joint!r}: only one-degree-of-freedom joints can be locked")
+        else:
+            low, high = model.lowerPositionLimit[i], model.upperPositionLimit[i]
+            q[i] = float(np.clip(0.0, low, high)) if value is None else float(value)
         ids.append(jid)
     if len(ids) == len(names):
         raise ValueError("cannot lock every joint: the robot would have no degree of freedom left")
     return pin.buildReducedModel(model, ids, q)
+
+
+#: Pinocchio's unbounded revolute joints (configuration (cos θ, sin θ)) and the revolute joint each becomes.
+_UNBOUNDED = {"JointModelRUBX": pin.JointModelRX, "JointModelRUBY": pin.JointModelRY, "JointModelRUBZ": pin.JointModelRZ}
+_UNBOUNDED_UNALIGNED = "JointModelRevoluteUnboundedUnaligned"
+#: Per-velocity arrays of a model that the angle model keeps as they are.
+_PER_VELOCITY = (
+    "effortLimit", "velocityLimit", "armature", "friction", "damping", "rotorInertia", "rotorGearRatio",
+    "lowerEffortLimit", "upperEffortLimit", "lowerVelocityLimit", "upperVelocityLimit",
+    "lowerDryFrictionLimit", "upperDryFrictionLimit",
+)
+
+
+def _continuous_joints(model: pin.Model) -> list[int]:
+    """The ids of ``model``'s continuous joints; a ValueError names any other joint with nq ≠ 1 or nv ≠ 1."""
+    out = []
+    for i in range(1, model.njoints):
+        joint = model.joints[i]
+        short = str(joint.shortname())
+        if short in _UNBOUNDED or short == _UNBOUNDED_UNALIGNED:
+            out.append(i)
+        elif joint.nq != 1 or joint.nv != 1:
+            raise ValueError(
+                f"joint {model.names[i]!r} is a {short} (nq = {joint.nq}, nv = {joint.nv}): bandprec supports joints of "
+                "one coordinate (revolute, prismatic, continuous). Lock it (Robot.from_urdf(..., locked_joints=[...])), "
+                "or model it as a chain of revolute or prismatic joints"
+            )
+    return out
+
+
+def _angle_model(model: pin.Model) -> pin.Model:
+    """``model`` with each continuous joint replaced by a revolute joint of the same axis without position limits:
+    the same tree, placements, inertias, frames and limits, so the same dynamics at θ as ``model`` at (cos θ, sin θ)."""
+    new = pin.Model()
+    new.name, new.gravity = model.name, model.gravity
+    lower, upper = [], []
+    for i in range(1, model.njoints):
+        joint, short = model.joints[i], str(model.joints[i].shortname())
+        if short in _UNBOUNDED or short == _UNBOUNDED_UNALIGNED:
+            joint = _UNBOUNDED[short]() if short in _UNBOUNDED else pin.JointModelRevoluteUnaligned(np.asarray(joint.axis))
+            lower.append([-np.inf])
+            upper.append([np.inf])
+        else:
+            lower.append(model.lowerPositionLimit[joint.idx_q : joint.idx_q + joint.nq])
+            upper.append(model.upperPositionLimit[joint.idx_q : joint.idx_q + joint.nq])
+        jid = new.addJoint(int(model.parents[i]), joint, model.jointPlacements[i], model.names[i])
+        new.appendBodyToJoint(jid, model.inertias[i], pin.SE3.Identity())
+    for frame in list(model.frames)[1:]:  # the universe frame exists already; inertias are in the bodies already
+        new.addFrame(pin.Frame(frame), False)
+    for attr in _PER_VELOCITY:
+        setattr(new, attr, np.array(getattr(model, attr)))
+    new.lowerPositionLimit, new.upperPositionLimit = np.concatenate(lower), np.concatenate(upper)
+    return new
+
+
+def joint_configuration(model: pin.Model, q: np.ndarray) -> np.ndarray:
+    """Joint coordinates ``q`` ``[..., nv]`` of ``model``'s joints (angles for continuous ones) as its configuration
+    ``[..., nq]``: (cos θ, sin θ) for a continuous joint, the coordinate itself for any other. The one joint map
+    of the dynamics' tests and the viewer."""
+    q = np.asarray(q, dtype=np.float64)
+    out = np.empty((*q.shape[:-1], model.nq))
+    for i in range(1, model.njoints):
+        joint = model.joints[i]
+        iq, iv = joint.idx_q, joint.idx_v
+        if joint.nq == 2 and joint.nv == 1:  # continuous
+            out[..., iq], out[..., iq + 1] = np.cos(q[..., iv]), np.sin(q[..., iv])
+        else:
+            out[..., iq : iq + joint.nq] = q[..., iv : iv + joint.nv]
+    return out

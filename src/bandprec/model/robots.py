@@ -1,4 +1,4 @@
-"""Ready-made robots. The UR10 carries the limits and motor inertia of the paper (Sec. 5.1)."""
+"""Ready-made robots: the UR10 with the limits and motor inertia of the paper (Sec. 5.1), the Panda and the Kinova Jaco2."""
 
 from __future__ import annotations
 
@@ -16,7 +16,10 @@ __all__ = [
     "UR10_ARMATURE",
     "UR10_MAX_TORQUE",
     "UR10_MAX_VELOCITY",
+    "KINOVA_ARMATURE",
     "example_robot_data_dir",
+    "kinova",
+    "kinova_urdf",
     "panda",
     "panda_urdf",
     "ur10",
@@ -40,8 +43,13 @@ PANDA_ARMATURE = np.full(7, 0.1)
 #: The Panda's gripper joints, locked (the arm has 7 joints).
 PANDA_FINGERS = ("panda_finger_joint1", "panda_finger_joint2")
 
+#: The Kinova Jaco2 (6 joints, three of them continuous) publishes no motor inertia either, nor does its URDF:
+#: an assumption of 0.1 kg·m² per joint, as for the Panda. Its τ* and q̇* are the URDF's effort and velocity limits.
+KINOVA_ARMATURE = np.full(6, 0.1)
+
 _UR10_RELATIVE = Path("robots", "ur_description", "urdf", "ur10_robot.urdf")
 _PANDA_RELATIVE = Path("robots", "panda_description", "urdf", "panda.urdf")
+_KINOVA_RELATIVE = Path("robots", "kinova_description", "robots", "kinova.urdf")
 
 
 def example_robot_data_dir() -> Path:
@@ -65,6 +73,17 @@ def ur10_urdf() -> Path:
 def panda_urdf() -> Path:
     """Path of the Franka Emika Panda URDF shipped by example-robot-data."""
     return example_robot_data_dir() / "example-robot-data" / _PANDA_RELATIVE
+
+
+def kinova_urdf() -> Path:
+    """Path of the Kinova Jaco2 (j2s6s200) URDF shipped by example-robot-data."""
+    return example_robot_data_dir() / "example-robot-data" / _KINOVA_RELATIVE
+
+
+def kinova(armature: np.ndarray | None = None) -> Robot:
+    """The Kinova Jaco2 arm (6 joints; joints 1, 4 and 6 are continuous: angles without position limits), with
+    its URDF's effort and velocity limits as τ* and q̇*. ``armature`` defaults to :data:`KINOVA_ARMATURE`."""
+    return Robot.from_urdf(kinova_urdf(), armature=KINOVA_ARMATURE if armature is None else armature, name="kinova")
 
 
 def panda(armature: np.ndarray | None = None) -> Robot:

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from bandprec.model.robot import Robot
+from bandprec.model.robot import Robot, joint_configuration
 
 __all__ = ["base_offset", "frame_id", "joint_map", "load_visuals", "robot_model", "robot_name"]
 
@@ -41,6 +41,8 @@ def robot_model(
             raise ValueError(f"{path} is not a valid URDF file: {str(exc).splitlines()[0]}") from None
     if isinstance(robot, Robot):
         model = robot.model
+        if urdf is None and robot.urdf is not None:  # the URDF it was loaded from holds its meshes
+            urdf = robot.urdf
     elif isinstance(robot, pin.Model):
         model = robot
     else:
@@ -87,21 +89,35 @@ def frame_id(model: pin.Model, name: str) -> int:
 
 
 def joint_map(model: pin.Model, urdf_model: pin.Model) -> Callable[[np.ndarray], np.ndarray]:
-    """q of ``model`` → q of the URDF's model, by joint name (joints it lacks at 0 clipped to their range)."""
-    names = list(model.names)[1:]
+    """q of ``model`` → q of the URDF's model, by joint name (joints it lacks at rest: 0 clipped to their range,
+    a continuous joint at angle 0). A joint that is continuous in the URDF and one coordinate in ``model`` (a
+    :class:`~bandprec.Robot` holds continuous joints as angles) is mapped as the dynamics map it
+    (:func:`bandprec.model.robot.joint_configuration`: (cos θ, sin θ))."""
     index = []
-    for j, name in enumerate(names):
+    for j in range(1, model.njoints):
+        name = model.names[j]
         if not urdf_model.existJointName(name):
             raise ValueError(f"the URDF has no joint {name!r}: its meshes do not belong to this robot")
-        jid = urdf_model.getJointId(name)
-        index.append((model.joints[j + 1].idx_q, urdf_model.joints[jid].idx_q, model.joints[j + 1].nq))
-    base = np.clip(np.zeros(urdf_model.nq), urdf_model.lowerPositionLimit, urdf_model.upperPositionLimit)
-    base = np.where(np.isfinite(base), base, 0.0)
+        mine, theirs = model.joints[j], urdf_model.joints[urdf_model.getJointId(name)]
+        if theirs.nv != mine.nv or (theirs.nq != mine.nq and not (theirs.nq == 2 and mine.nq == 1)):
+            raise ValueError(f"joint {name!r} has {mine.nq} coordinates in the robot but {theirs.nq} in the URDF")
+        index.append((mine.idx_q, theirs.idx_q, mine.nq, theirs.nq))
+    rest = np.zeros(urdf_model.nv)
+    base = joint_configuration(urdf_model, rest)  # continuous joints at (1, 0)
+    bounded = np.isfinite(urdf_model.lowerPositionLimit) & np.isfinite(urdf_model.upperPositionLimit)
+    base = np.where(bounded, np.clip(base, urdf_model.lowerPositionLimit, urdf_model.upperPositionLimit), base)
+    for j in range(1, urdf_model.njoints):  # (cos, sin) pairs stay on the circle whatever their "limits" say
+        joint = urdf_model.joints[j]
+        if joint.nq == 2 and joint.nv == 1:
+            base[joint.idx_q : joint.idx_q + 2] = (1.0, 0.0)
 
     def convert(q: np.ndarray) -> np.ndarray:
         out = base.copy()
-        for i_model, i_urdf, n in index:
-            out[i_urdf: i_urdf + n] = q[i_model: i_model + n]
+        for i_model, i_urdf, n_model, n_urdf in index:
+            if n_model == n_urdf:
+                out[i_urdf : i_urdf + n_urdf] = q[i_model : i_model + n_model]
+            else:  # an angle onto a continuous joint
+                out[i_urdf], out[i_urdf + 1] = np.cos(q[i_model]), np.sin(q[i_model])
         return out
 
     return convert
