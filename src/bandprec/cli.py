@@ -17,12 +17,15 @@ import contextlib
 import importlib.metadata
 import json
 import os
+import re
+import shlex
+import signal
 import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from .errors import BandprecError, CommandError, ConfigError
+from .errors import BandprecError, CommandError, ConfigError, cut_message
 
 __all__ = ["CommandError", "main"]
 
@@ -67,6 +70,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     run_dir = _path(args.out, "--out") or Path("runs") / args.task
     config_file = _path(args.config, "--config")
     data: dict = load_config(config_file) if config_file is not None else {}
+    if isinstance(data.get("changes"), list):  # a resumed run's config.json: its record of resumes is no setting
+        warnings.warn(f"{config_file}: its 'changes' (a resumed run's record) are left out: its settings are the "
+                      "run's latest", stacklevel=1)
+        del data["changes"]
     if "task" in data and data["task"] != args.task:
         raise CommandError(f"the config file names task {data['task']!r}, the command {args.task!r}")
     data["task"] = args.task
@@ -77,6 +84,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         data["precondition"] = False
     if args.resume and RunDir(run_dir).config.is_file() and config_file is None:
         saved, _changes = read_run_config(run_dir)  # the run's config; the flags change it (checked by train)
+        if saved.get("task") != args.task:
+            raise CommandError(f"{run_dir} holds a run of task {str(saved.get('task'))[:80]!r}, not {args.task!r}: "
+                               f"resume it as that task, or train {args.task!r} into another --out")
         data = {**saved, **{k: v for k, v in data.items() if k != "task"}}
     config: TrainConfig = resolve_config(data)
     if args.nproc is not None and args.nproc > 1 and not launched():  # checked here, then run by every rank
@@ -89,8 +99,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if not ranks.lead:
         return 130 if result.interrupted else 0
     if result.interrupted:
-        more = f" --nproc {ranks.world}" if ranks.world > 1 else ""
-        print(f"stopped at step {result.step}; continue with: bandprec train {args.task} --out {run_dir} --resume{more}")
+        more = ["--nproc", str(ranks.world)] if ranks.world > 1 else []
+        command = shlex.join(["bandprec", "train", args.task, "--out", str(run_dir), "--resume", *more])
+        print(f"stopped at step {result.step}; continue with: {command}")
         return 130
     print(f"trained {config.task} for {result.step} steps; run directory: {run_dir}")
     return 0
@@ -115,12 +126,15 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from .atomic import write_atomic
     from .rundir import RunDir, load_run
+    from .runlock import RunLock
 
     run_dir = _path(args.run_dir, "the run directory")
-    config, task, model = load_run(run_dir)
-    metrics = task.evaluate(model, task.test_inputs())
     out = RunDir(run_dir).eval
-    write_atomic(out, (json.dumps(metrics, indent=2) + "\n").encode())  # before printing: `| head` may close stdout
+    # locked: no run trains there while its model is evaluated and eval.json written
+    with RunLock(run_dir, "eval") if RunDir(run_dir).config.is_file() else contextlib.nullcontext():
+        config, task, model = load_run(run_dir)
+        metrics = task.evaluate(model, task.test_inputs())
+        write_atomic(out, (json.dumps(metrics, indent=2) + "\n").encode())  # before printing: `| head` may close stdout
     width = max(len(k) for k in metrics)
     print(f"{'metric':{width}s}  value")
     for k, v in metrics.items():
@@ -140,10 +154,19 @@ def _default_steps() -> str:
     return ", ".join(lengths) if lengths else f"{fallback}"
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, taking a negative number in any float notation (``-9.254e-1``, ``-1e3``) for a value, not an
+    option (argparse's own pattern knows only ``-1`` and ``-.5``); subparsers, plugins' included, are of this class."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        self._negative_number_matcher = re.compile(r"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?$|^-(?:inf|nan)$", re.I)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .tasks import plugin_failed
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="bandprec", description="Learn robot trajectories from the model-based trajectory loss."
     )
     parser.add_argument("--traceback", action="store_true", help="show the full traceback of an error")
@@ -273,7 +296,26 @@ def _expected(exc: BaseException) -> bool:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``bandprec`` command; returns the exit code."""
+    """Entry point of the ``bandprec`` command; returns the exit code. Called without ``argv`` (the console script,
+    ``python -m bandprec``) it is the process's command: a Ctrl-C after it returned, while the interpreter exits,
+    ends the process with exit code 130 (not a traceback, not the signal's status)."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # while an error was reported or the command returned
+        return 130
+    finally:
+        if argv is None:
+            with contextlib.suppress(ValueError):  # not the main thread
+                signal.signal(signal.SIGINT, _interrupted_at_exit)
+
+
+def _interrupted_at_exit(signum: int, frame: object) -> None:
+    with contextlib.suppress(Exception):
+        sys.stdout.flush()
+    os._exit(130)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     warnings.formatwarning = _one_line_warning  # a command's warnings are one line each, without source lines
     try:  # loading the plugins' entry points takes a moment: a Ctrl-C then is no traceback either
         parser = build_parser()
@@ -334,7 +376,7 @@ def _report(exc: Exception) -> int:
     elif env is not None and env["WORLD_SIZE"] > 1:
         lines = []
     for line in lines:
-        print(f"bandprec: {kind}: {line}", file=sys.stderr)
+        print(f"bandprec: {kind}: {cut_message(line)}", file=sys.stderr)
     return 2 if expected else 1
 
 

@@ -69,7 +69,7 @@ class TrainConfig:
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = set(data) - set(names)
         if unknown:
-            raise ConfigError(f"unknown config keys {sorted(unknown)}; known: {sorted(names)}")
+            raise ConfigError(f"unknown config keys {_show(sorted(map(str, unknown)))}; known: {sorted(names)}")
         if "task" not in data:
             raise ConfigError("the config must name a task")
         config = cls(**data)
@@ -82,41 +82,44 @@ class TrainConfig:
             (isinstance(self.task, str) and self.task, "task must be a task name"),
             (isinstance(self.task_options, dict), "task_options must be a mapping"),
             (isinstance(self.optimizer_options, dict), "optimizer_options must be a mapping"),
-            (_is_int(self.steps) and self.steps >= 0, f"steps must be a non-negative integer, got {self.steps!r}"),
+            (_is_int(self.steps) and self.steps >= 0, f"steps must be a non-negative integer, got {_show(self.steps)}"),
             (
                 _is_int(self.batch_size) and self.batch_size >= 1,
-                f"batch_size must be a positive integer, got {self.batch_size!r}",
+                f"batch_size must be a positive integer, got {_show(self.batch_size)}",
             ),
-            (_is_num(self.lr) and self.lr > 0, f"lr must be positive, got {self.lr!r}"),
+            (_is_num(self.lr) and self.lr > 0, f"lr must be positive, got {_show(self.lr)}"),
             (
                 _is_num(self.torque_limit_fraction) and 0 <= self.torque_limit_fraction < 1,
-                f"torque_limit_fraction must lie in [0, 1), got {self.torque_limit_fraction!r}",
+                f"torque_limit_fraction must lie in [0, 1), got {_show(self.torque_limit_fraction)}",
             ),
             (
                 _is_num(self.velocity_limit_fraction) and 0 <= self.velocity_limit_fraction < 1,
-                f"velocity_limit_fraction must lie in [0, 1), got {self.velocity_limit_fraction!r}",
+                f"velocity_limit_fraction must lie in [0, 1), got {_show(self.velocity_limit_fraction)}",
             ),
             (
                 self.lr_schedule in ("step", "cosine", "constant"),
-                f"lr_schedule must be step, cosine or constant, got {self.lr_schedule!r}",
+                f"lr_schedule must be step, cosine or constant, got {_show(self.lr_schedule)}",
             ),
-            (_is_num(self.lr_decay) and 0 < self.lr_decay <= 1, f"lr_decay must lie in (0, 1], got {self.lr_decay!r}"),
+            (_is_num(self.lr_decay) and 0 < self.lr_decay <= 1, f"lr_decay must lie in (0, 1], got {_show(self.lr_decay)}"),
             (_is_int(self.lr_decay_every) and self.lr_decay_every >= 1, "lr_decay_every must be a positive integer"),
             (_is_int(self.checkpoint_every) and self.checkpoint_every >= 1, "checkpoint_every must be a positive integer"),
             (
                 self.clip_grad_norm is None or (_is_num(self.clip_grad_norm) and self.clip_grad_norm > 0),
-                f"clip_grad_norm must be positive or null, got {self.clip_grad_norm!r}",
+                f"clip_grad_norm must be positive or null, got {_show(self.clip_grad_norm)}",
             ),
-            (_is_int(self.seed), f"seed must be an integer, got {self.seed!r}"),
+            (
+                _is_int(self.seed) and SEED_RANGE[0] <= self.seed < SEED_RANGE[1],
+                f"seed must be an integer in [-2**63, 2**64) (torch's seeds), got {_show(self.seed)}",
+            ),
             (isinstance(self.precondition, bool), "precondition must be true or false"),
-            (_is_num(self.damping) and self.damping >= 0, f"damping must be non-negative, got {self.damping!r}"),
+            (_is_num(self.damping) and self.damping >= 0, f"damping must be non-negative, got {_show(self.damping)}"),
             (
                 self.trust_radius is None or (_is_num(self.trust_radius) and self.trust_radius > 0),
-                f"trust_radius must be a positive number of radians per knot or null, got {self.trust_radius!r}",
+                f"trust_radius must be a positive number of radians per knot or null, got {_show(self.trust_radius)}",
             ),
-            (self.start_gradient in ("none", "exact"), f"start_gradient must be none or exact, got {self.start_gradient!r}"),
-            (_is_int(self.workers) and self.workers >= 0, f"workers must be a non-negative integer, got {self.workers!r}"),
-            (hasattr(torch.optim, str(self.optimizer)), f"optimizer must name a torch.optim class, got {self.optimizer!r}"),
+            (self.start_gradient in ("none", "exact"), f"start_gradient must be none or exact, got {_show(self.start_gradient)}"),
+            (_is_int(self.workers) and self.workers >= 0, f"workers must be a non-negative integer, got {_show(self.workers)}"),
+            (hasattr(torch.optim, str(self.optimizer)), f"optimizer must name a torch.optim class, got {_show(self.optimizer)}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -124,6 +127,38 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+#: The seeds torch takes (``torch.manual_seed``): a 64-bit integer, signed or not.
+SEED_RANGE = (-(2**63), 2**64)
+#: How deeply a config's values may nest (lists and mappings in task_options, say).
+MAX_DEPTH = 32
+
+
+def _show(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` for a message, cut to ``limit`` characters (a 100 MB value is not echoed)."""
+    if isinstance(value, str) and len(value) > 4 * limit:
+        value = value[: 4 * limit]
+    try:
+        text = repr(value)
+    except ValueError:  # an integer of more digits than Python prints
+        text = f"<an integer of {value.bit_length()} bits>" if isinstance(value, int) else f"<a {type(value).__name__}>"
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
+
+
+def _depth(value: Any) -> int:
+    """How deeply lists and mappings nest in ``value`` (0 for a plain value), counted without recursion."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        item, level = stack.pop()
+        children = item.values() if isinstance(item, Mapping) else item if isinstance(item, (list, tuple)) else None
+        if children is None:
+            continue
+        deepest = max(deepest, level + 1)
+        if deepest > MAX_DEPTH:
+            return deepest
+        stack.extend((child, level + 1) for child in children)
+    return deepest
 
 
 def _is_int(x: Any) -> bool:
@@ -152,6 +187,8 @@ def _json_kind(value: Any) -> str:
 def _check_mapping(data: Any) -> None:
     if not isinstance(data, Mapping):
         raise ConfigError(f"the config must be a JSON object of TrainConfig fields, not {_json_kind(data)}")
+    if _depth(data) > MAX_DEPTH:
+        raise ConfigError(f"the config nests lists and mappings more than {MAX_DEPTH} deep")
 
 
 def resolve_config(data: Mapping[str, Any]) -> TrainConfig:
@@ -193,9 +230,13 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
         else:
             data = json.loads(text)
     except ValueError as exc:
-        raise ConfigError(f"cannot parse config file {path}: {exc}") from None
+        raise ConfigError(f"cannot parse config file {path}: {str(exc)[:300]}") from None
+    except RecursionError:
+        raise ConfigError(f"cannot parse config file {path}: it nests lists or objects too deeply") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a JSON object of TrainConfig fields, not {_json_kind(data)}")
+    if _depth(data) > MAX_DEPTH:
+        raise ConfigError(f"config file {path} nests lists and objects more than {MAX_DEPTH} deep")
     return data
 
 

@@ -19,6 +19,8 @@ How the ``bandprec`` command reports an exception (``bandprec.cli.main``):
   Pinocchio, the standard library): that is a bug of ours, not a mistake of the user's.
   A ``ValueError`` from a C function called directly by our code has no frame of its own and
   counts as ours.
+
+Either way a line longer than :data:`MESSAGE_LIMIT` characters is cut (:func:`cut_message`).
 """
 
 from __future__ import annotations
@@ -31,7 +33,18 @@ __all__ = [
     "CorruptFileError",
     "DivergenceError",
     "WriteError",
+    "cut_message",
 ]
+
+#: The longest line of an error message the command prints (a 100 MB config value is not echoed).
+MESSAGE_LIMIT = 2000
+
+
+def cut_message(line: str, limit: int = MESSAGE_LIMIT) -> str:
+    """``line``, cut to ``limit`` characters with a note of how long it was."""
+    if len(line) <= limit:
+        return line
+    return f"{line[:limit]}… ({len(line)} characters, cut)"
 
 
 class BandprecError(Exception):

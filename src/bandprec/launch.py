@@ -110,7 +110,9 @@ def _report_failure(failures: Mapping[int, Any]) -> int:
         where = "" if same else f"rank {rank}: "  # every rank failed alike (a divergence): no rank to name
         print(f"bandprec: {data['kind']}: {where}{data['message']}", file=sys.stderr)
         return 2 if data["kind"] == "error" else 1
-    rank, failure = min(failures.items(), key=lambda item: (item[1].timestamp, item[0]))
+    # the rank that went away (killed, crashed), not one that lost contact with it: their timestamps are whole
+    # seconds, often the same, so that the earliest alone named rank 0 for a killed rank 1
+    rank, failure = min(failures.items(), key=lambda item: (item[1].exitcode == PEER_EXIT, item[1].timestamp, item[0]))
     if failure.exitcode < 0:
         what = f"was killed by {failure.signal_name()}"
     elif failure.exitcode == PEER_EXIT:

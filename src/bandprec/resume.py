@@ -13,6 +13,8 @@ from typing import Any
 from .config import TrainConfig, _plain
 from .errors import CheckpointError
 from .rundir import CONFIG, RunDir, _RunConfig, load_checkpoint, read_run_config
+from .runlock import RunLock
+from .runlog import read_log
 from .tasks import Task
 
 __all__ = ["RESUME_MAY_CHANGE", "prepare_run_dir", "resume_changes"]
@@ -32,6 +34,11 @@ def _check_resume(run_dir: Path, config: TrainConfig, task: Task) -> _RunConfig:
     if not RunDir(run_dir).config.is_file():
         raise CheckpointError(f"{run_dir} holds no run to resume (no {CONFIG})")
     saved, history = read_run_config(run_dir)
+    if saved.get("task") != config.task:
+        raise CheckpointError(
+            f"{run_dir} holds a run of task {str(saved.get('task'))[:80]!r}, not {config.task!r}: resume it as "
+            f"that task, or train {config.task!r} into another --out"
+        )
     mine = config.to_dict()
     # a run of an older version recorded only the options it set: compare with the defaults filled in
     saved["task_options"] = _plain({**task.default_options, **saved.get("task_options", {})})
@@ -51,15 +58,25 @@ def _check_resume(run_dir: Path, config: TrainConfig, task: Task) -> _RunConfig:
 
 
 def prepare_run_dir(
-    run_dir: Path, config: TrainConfig, task: Task, resume: bool
+    run_dir: Path, config: TrainConfig, task: Task, resume: bool, lock: RunLock | None = None
 ) -> tuple[dict[str, Any] | None, _RunConfig | None]:
     """Create the run directory, or check it for a resume; returns the checkpoint to resume from and, on a
-    resume, the run's saved config and changes."""
+    resume, the run's saved config and changes. With ``lock`` (the run directory's), it is taken first: a second
+    process in the same directory is refused before it looks at any file (:class:`~bandprec.runlock.RunDirBusy`)."""
     files = RunDir(run_dir)
     ckpt_path = files.checkpoint
+    if lock is not None:
+        if not resume:
+            run_dir.mkdir(parents=True, exist_ok=True)
+        if not resume or files.config.is_file():  # a resume of no run: refused below
+            lock.acquire()
     if resume:
         saved = _check_resume(run_dir, config, task)
-        return (load_checkpoint(ckpt_path) if ckpt_path.exists() else None), saved
+        checkpoint = load_checkpoint(ckpt_path) if ckpt_path.exists() else None
+        if files.log.exists() or files.log.is_symlink():  # a damaged log: refused before anything is written
+            step = checkpoint.get("step") if checkpoint is not None else 0
+            read_log(files.log, step if isinstance(step, int) else 0)
+        return checkpoint, saved
     if ckpt_path.exists() or files.model.exists():
         raise CheckpointError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
     run_dir.mkdir(parents=True, exist_ok=True)

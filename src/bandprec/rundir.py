@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .atomic import write_atomic
+from .atomic import RETRY, write_atomic
 from .config import TrainConfig, _json_kind
 from .errors import CheckpointError, CorruptFileError
 from .tasks import Task, load_task
@@ -152,12 +152,13 @@ def _first_non_finite(obj: Any, where: str = "") -> str | None:
     return None
 
 
-def save_atomic(obj: Any, path: str | os.PathLike[str]) -> None:
+def save_atomic(obj: Any, path: str | os.PathLike[str], *, retry: str = RETRY) -> None:
     """``torch.save`` atomically: serialise in memory, write a temporary file beside ``path``, fsync, rename.
 
     A dict gets its checksum (key ``sha256``, see :func:`load_checkpoint`). On any failure the
     temporary file is removed and ``path`` keeps its old content; a failed write (a full disk)
-    raises :class:`~bandprec.errors.WriteError`, an ``OSError`` naming the file.
+    raises :class:`~bandprec.errors.WriteError`, an ``OSError`` naming the file (on a full disk: ending with
+    ``retry``). A device, a directory or a symbolic link at ``path`` is refused (:func:`~bandprec.atomic.write_atomic`).
     """
     path = Path(path)
     if isinstance(obj, Mapping):
@@ -165,7 +166,7 @@ def save_atomic(obj: Any, path: str | os.PathLike[str]) -> None:
         obj[CHECKSUM] = _checksum(obj)
     buffer = io.BytesIO()
     torch.save(obj, buffer)
-    write_atomic(path, buffer.getbuffer())
+    write_atomic(path, buffer.getbuffer(), retry=retry)
 
 
 def _load_failure(exc: Exception) -> str:
@@ -267,6 +268,8 @@ def read_run_config(run_dir: str | os.PathLike[str]) -> _RunConfig:
         raise CheckpointError(f"{Path(run_dir)} is not a bandprec run directory (no {CONFIG})") from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{path} is not a valid run config: {exc}") from None
+    except RecursionError:
+        raise CheckpointError(f"{path} is not a valid run config: it is nested too deeply") from None
     if not isinstance(data, dict):
         raise CheckpointError(f"{path} is not a valid run config: it holds {_json_kind(data)}, not a JSON object")
     changes = data.pop("changes", [])
@@ -275,12 +278,14 @@ def read_run_config(run_dir: str | os.PathLike[str]) -> _RunConfig:
     return data, changes
 
 
-def write_run_config(run_dir: str | os.PathLike[str], config: TrainConfig, changes: list[dict[str, Any]]) -> None:
+def write_run_config(
+    run_dir: str | os.PathLike[str], config: TrainConfig, changes: list[dict[str, Any]], *, retry: str = RETRY
+) -> None:
     """Write a run's ``config.json`` atomically: ``config``'s fields and, if any, the ``changes`` of its resumes."""
     data = config.to_dict()
     if changes:
         data["changes"] = changes
-    write_atomic(RunDir(run_dir).config, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
+    write_atomic(RunDir(run_dir).config, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode(), retry=retry)
 
 
 def load_run(run_dir: str | os.PathLike[str]) -> tuple[TrainConfig, Task, nn.Module]:

@@ -9,12 +9,41 @@ from __future__ import annotations
 import csv
 import io
 import os
+import warnings
 from pathlib import Path
 
-from .atomic import write_atomic
+from .atomic import open_regular, write_atomic
+from .errors import CheckpointError
 from .rundir import RunDir
 
-__all__ = ["RunLog"]
+__all__ = ["RESUME_RETRY", "RunLog", "read_log"]
+
+#: What a failed write of a run's file on a full disk advises.
+RESUME_RETRY = "free space and resume (--resume)"
+
+
+def read_log(path: Path, keep_until: int) -> tuple[list[str] | None, list[dict[str, str]]]:
+    """The columns of the log at ``path`` and its complete rows up to step ``keep_until``; a damaged log (a row
+    without a step number, an unreadable file) raises :class:`~bandprec.errors.CheckpointError` naming it. Only
+    complete lines count: a kill can leave the start of a row ("1" of step 15's, kept as step 1) or of the header."""
+    try:
+        with open_regular(path, 0, "r") as fh:
+            text = fh.read()
+        reader = csv.DictReader(io.StringIO(text[: text.rfind("\n") + 1], newline=""))
+        columns = reader.fieldnames and list(reader.fieldnames)
+        rows = []
+        for number, row in enumerate(reader, start=2):
+            step = row.get("step")
+            if step is None or not step.strip().isdigit():
+                raise ValueError(f"line {number} has no step number ({str(step)[:40]!r})")
+            if int(step) <= keep_until:
+                rows.append(row)
+    except (ValueError, csv.Error, UnicodeDecodeError) as exc:
+        raise CheckpointError(
+            f"{path} is damaged ({str(exc)[:200]}): the run cannot be resumed with it; move it away to resume "
+            "with a log that starts at the checkpoint"
+        ) from None
+    return columns or None, rows
 
 
 class RunLog:
@@ -29,22 +58,20 @@ class RunLog:
     def __init__(self, path: Path, keep_until: int | None, tensorboard: bool) -> None:
         self.path = path
         self.columns: list[str] | None = None
-        if keep_until is None or not path.exists():
-            path.write_text("")  # a new run: an empty log
+        if keep_until is not None and not path.exists() and keep_until > 0:
+            warnings.warn(f"{path} is missing (deleted?): the resumed run's log holds only the steps after "
+                          f"{keep_until}", stacklevel=2)
+        if keep_until is None or not path.exists():  # a new run: an empty log (never through a symbolic link)
+            self.fh = open_regular(path, os.O_TRUNC | os.O_APPEND, "a", create=True)
         else:  # resume: drop steps after the checkpoint, atomically
-            with open(path, newline="") as fh:
-                text = fh.read()
-            # only complete lines: a kill can leave the start of a row ("1" of step 15's, kept as step 1) or of the header
-            reader = csv.DictReader(io.StringIO(text[: text.rfind("\n") + 1], newline=""))
-            self.columns = reader.fieldnames and list(reader.fieldnames)
-            rows = [r for r in reader if int(r["step"]) <= keep_until]
+            self.columns, rows = read_log(path, keep_until)
             kept = io.StringIO(newline="")
             if self.columns:
                 writer = csv.DictWriter(kept, fieldnames=self.columns)
                 writer.writeheader()
                 writer.writerows(rows)
-            write_atomic(path, kept.getvalue().encode())
-        self.fh = open(path, "a", newline="")  # noqa: SIM115 - open for the run, closed by close()
+            write_atomic(path, kept.getvalue().encode(), retry=RESUME_RETRY)
+            self.fh = open_regular(path, os.O_APPEND, "a")
         self.writer: csv.DictWriter | None = None
         if self.columns:
             self._start_writer(self.columns)

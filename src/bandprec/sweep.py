@@ -13,12 +13,14 @@ varied values, the outcome, the last log row's loss terms, the test metrics), is
 from __future__ import annotations
 
 import concurrent.futures as futures
+import contextlib
 import csv
 import io
 import itertools
 import multiprocessing
 import os
 import re
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -26,6 +28,7 @@ from typing import Any
 from .atomic import write_atomic
 from .config import load_config
 from .errors import ConfigError
+from .runlock import RunLock
 
 __all__ = ["SweepStopped", "expand_grid", "load_grid", "sweep"]
 
@@ -77,13 +80,39 @@ def expand_grid(base: Mapping[str, Any], grid: Mapping[str, Sequence[Any]]) -> l
     return runs
 
 
-def _register(factories: Mapping[str, Callable[..., Any]]) -> None:
+def _die_with(parent: int) -> None:
+    """In a run process: end when the sweep's process ``parent`` ends, however it ends (``kill -9`` included), so
+    that no run trains on and no queued run starts behind its back. Linux: the kernel sends SIGKILL
+    (``PR_SET_PDEATHSIG``); elsewhere, and as a second line, a thread that watches the parent's pid."""
+    import signal
+    import threading
+    import time
+
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent ended before the line above
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="bandprec-sweep-parent", daemon=True).start()
+
+
+def _register(factories: Mapping[str, Callable[..., Any]], parent: int | None = None) -> None:
     """In a run process: the tasks registered in the sweep's process (not only the installed ones); Ctrl-C is for
-    the runs' own graceful stop (``train``), not for the pool's process."""
+    the runs' own graceful stop (``train``), not for the pool's process; the process ends with its ``parent``."""
     import signal
 
     from .tasks import register_task
 
+    if parent is not None:
+        _die_with(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for name, factory in factories.items():
         register_task(name, factory)
@@ -124,7 +153,7 @@ def sweep(task: str, base: Mapping[str, Any], grid: Mapping[str, Sequence[Any]],
     returns the path of the table (``sweep.csv``; ``sweep.md`` beside it). Each run is one process with
     ``workers=0`` unless the grid sets ``workers``. Ctrl-C: the running runs stop gracefully, no other starts, the
     table is written and :class:`SweepStopped` raised."""
-    from .tasks import _registry, available_tasks, load_task
+    from .tasks import available_tasks, load_task
 
     if "task" in base and base["task"] != task:
         raise ConfigError(f"the grid's base names task {base['task']!r}, the command {task!r}")
@@ -132,6 +161,15 @@ def sweep(task: str, base: Mapping[str, Any], grid: Mapping[str, Sequence[Any]],
     available_tasks()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    with RunLock(out, "sweep"):  # one sweep at a time in out: a second is refused, naming the first's pid
+        return _sweep(task, base, grid, out, nproc, evaluate, report)
+
+
+def _sweep(task: str, base: Mapping[str, Any], grid: Mapping[str, Sequence[Any]], out: Path, nproc: int,
+           evaluate: bool, report: Callable[[str], None]) -> Path:
+    """:func:`sweep` under the sweep directory's lock."""
+    from .tasks import _registry
+
     runs = expand_grid({"workers": 0, **base, "task": task}, grid)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -141,7 +179,7 @@ def sweep(task: str, base: Mapping[str, Any], grid: Mapping[str, Sequence[Any]],
     marker = out / STOP_MARKER
     marker.unlink(missing_ok=True)
     with futures.ProcessPoolExecutor(max_workers=nproc, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_register, initargs=({task: _registry[task]},)) as pool:
+                                     initializer=_register, initargs=({task: _registry[task]}, os.getpid())) as pool:
         pending = {pool.submit(_run, data, str(out / name), evaluate): name for name, _, data in runs}
         while pending:
             try:

@@ -48,7 +48,8 @@ from .rundir import (  # CHECKSUM, FINAL_MODEL, LOG: names this module held befo
     save_atomic,
     write_run_config,
 )
-from .runlog import RunLog
+from .runlock import RunLock
+from .runlog import RESUME_RETRY, RunLog
 from .schedule import Schedule, check_lr_factors
 from .tasks import Task, load_task
 
@@ -102,8 +103,8 @@ def _make_optimizer(config: TrainConfig, groups: list[dict[str, Any]]) -> torch.
     cls = getattr(torch.optim, config.optimizer)
     try:
         return cls(groups, **config.optimizer_options)
-    except TypeError as exc:
-        raise ConfigError(f"bad optimizer_options for {config.optimizer}: {exc}") from None
+    except (TypeError, ValueError, RuntimeError) as exc:  # torch's own checks (Adam's betas in [0, 1), say)
+        raise ConfigError(f"bad optimizer_options for {config.optimizer}: {str(exc)[:300]}") from None
 
 
 def _lr_factor(config: TrainConfig, step: int) -> float:
@@ -168,7 +169,16 @@ def train(
     Inside a torch.distributed process group (``bandprec train --nproc N``, torchrun) every rank calls it: each
     computes its slice of the global batch, rank 0 alone prepares the run directory, writes the log and the
     checkpoints and prints (docs/training.md); each rank returns the same result.
+    The run directory is locked for the run (:class:`~bandprec.runlock.RunLock`): another process is refused.
     """
+    lock = RunLock(Path(run_dir), "resume" if resume else "train")  # rank 0 takes it in prepare_run_dir
+    try:
+        return _train(config, run_dir, lock, resume, progress, tensorboard)
+    finally:
+        lock.release()
+
+
+def _train(config: TrainConfig, run_dir: Any, lock: RunLock, resume: bool, progress: bool, tensorboard: bool) -> RunResult:
     if isinstance(run_dir, str) and not run_dir.strip():
         raise ConfigError("the run directory must not be empty")
     config.validate()
@@ -179,7 +189,7 @@ def train(
     if ranks.world > config.batch_size:
         raise ConfigError(f"{ranks.world} ranks need a batch of at least {ranks.world} samples (batch_size is "
                           f"{config.batch_size}): every rank computes a slice of the batch")
-    checkpoint, saved = ranks.lead_first(prepare_run_dir, run_dir, config, task, resume)  # broadcast to the ranks
+    checkpoint, saved = ranks.lead_first(prepare_run_dir, run_dir, config, task, resume, lock if ranks.lead else None)
 
     torch.manual_seed(config.seed)
     model = task.build_model()
@@ -202,7 +212,7 @@ def train(
     # config.json only now, once the checkpoint fits: a refused resume leaves the run as it was
     changes = resume_changes(saved[0], config, start) if saved is not None else []
     if ranks.lead:
-        write_run_config(run_dir, config, (saved[1] if saved is not None else []) + changes)
+        write_run_config(run_dir, config, (saved[1] if saved is not None else []) + changes, retry=RESUME_RETRY)
         for c in changes:
             print(f"{run_dir}: resumed at step {c['step']}: {c['key']} {show(c['old'])} → {show(c['new'])}", flush=True)
     # ranks replace the layer's helper processes: each rank computes its slice in its own process
@@ -225,7 +235,7 @@ def train(
         nonlocal saved_step
         if log is not None:  # rank 0 writes the run's files
             log.flush()
-            save_atomic(checkpoint_state, files.checkpoint)
+            save_atomic(checkpoint_state, files.checkpoint, retry=RESUME_RETRY)
         saved_step = checkpoint_state["step"]
 
     def diverged(reason: str) -> DivergenceError:
@@ -291,7 +301,7 @@ def train(
         layer.close()
     if step >= config.steps and ranks.lead:
         save_atomic(
-            {"format": FORMAT, "step": step, "task": config.task, "model": model.state_dict()}, files.model
+            {"format": FORMAT, "step": step, "task": config.task, "model": model.state_dict()}, files.model, retry=RESUME_RETRY
         )
     return RunResult(run_dir, task, model, step, schedule, interrupted=step < config.steps, changes=changes)
 
