@@ -39,6 +39,7 @@ __all__ = [
     "FINAL_MODEL",
     "FORMAT",
     "LOG",
+    "RUN_FILES",
     "TENSORBOARD",
     "RunDir",
     "load_checkpoint",
@@ -55,6 +56,8 @@ CHECKPOINT = "checkpoint.pt"
 FINAL_MODEL = "model.pt"
 EVAL = "eval.json"
 TENSORBOARD = "tensorboard"
+#: The files (and the folder) of a run directory that bandprec writes (``.lock`` aside: :mod:`bandprec.runlock`).
+RUN_FILES = (CONFIG, LOG, CHECKPOINT, FINAL_MODEL, EVAL, TENSORBOARD)
 #: The format version of checkpoints and model files (key ``format``).
 FORMAT = 1
 #: The key of a saved dict's checksum (SHA-256 over the rest of its content, see :func:`save_atomic`).

@@ -3,8 +3,8 @@
 :class:`RunLock` holds ``fcntl.flock`` on the file ``.lock`` in the directory for as long as the process works in
 it, and writes its pid and what it does into that file. A second process is refused at once with
 :class:`RunDirBusy`, naming the directory and the holder's pid. The kernel releases the lock when its holder
-dies (a SIGKILL included), so that a lock left behind never blocks: the next process takes it over and says that
-the last holder (its pid from the file) ended without releasing it. Where ``flock`` is missing (not POSIX) the
+dies (a SIGKILL included), so that a lock left behind never blocks: the next process takes it over and notes on
+stderr that the last holder (its pid from the file) ended without releasing it. Where ``flock`` is missing (not POSIX) the
 lock is a no-op.
 """
 
@@ -14,7 +14,6 @@ import contextlib
 import errno
 import os
 import sys
-import warnings
 from pathlib import Path
 from types import TracebackType
 
@@ -75,8 +74,8 @@ class RunLock:
         return self._fd is not None
 
     def acquire(self) -> None:
-        """Take the lock, or raise :class:`RunDirBusy` at once (never waits); warns where the last holder died
-        without releasing it."""
+        """Take the lock, or raise :class:`RunDirBusy` at once (never waits); notes on stderr where the last holder
+        died without releasing it."""
         if self._fd is not None or fcntl is None:
             return
         check_target(self.file, "lock")
@@ -94,11 +93,9 @@ class RunLock:
                 raise RunDirBusy(self._busy_message(fd), errno.EBUSY) from None
             previous = os.pread(fd, 4096, 0).decode("utf-8", "replace")
             pid, what = _holder(previous)
-            if pid is not None and pid != os.getpid():
-                warnings.warn(
-                    f"{self.path}: the last {what or 'bandprec'} process there (pid {pid}) ended without releasing "
-                    "its lock (killed?); taking the lock over", stacklevel=2,
-                )
+            if pid is not None and pid != os.getpid():  # a note, not a warning: after a kill this is how it goes on
+                print(f"bandprec: note: {self.path}: the last {what or 'bandprec'} process there (pid {pid}) ended "
+                      "without releasing its lock (killed?); taking the lock over", file=sys.stderr, flush=True)
             record = f"{os.getpid()} {self.what}\n".encode()
             os.ftruncate(fd, 0)
             os.pwrite(fd, record, 0)

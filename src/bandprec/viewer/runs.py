@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,23 @@ from .page import check_output_path, require_meshcat
 from .replay import Replay, replay_html, segment_starts
 
 __all__ = ["replay_run"]
+
+
+def _refuse_run_file(run_dir: Path, out: Path) -> None:
+    """Refuse to write the replay over one of the run's own files (``model.pt``, ``config.json``, …, their
+    temporaries, the lock), by name or as the same file under another name; refuse a device or a link there."""
+    from ..atomic import check_target
+    from ..errors import WriteError
+    from ..rundir import RUN_FILES
+    from ..runlock import LOCK
+
+    check_target(out)
+    names = {*RUN_FILES, LOCK, *(f".{name}.tmp" for name in RUN_FILES)}
+    inside = run_dir.is_dir() and out.parent.resolve() == run_dir.resolve() and out.name in names
+    same = out.exists() and any((run_dir / n).exists() and os.path.samefile(out, run_dir / n) for n in names)
+    if inside or same:
+        raise WriteError(f"refusing to write the replay to {out}: it is a file of the run {run_dir} itself (give "
+                         "another file name, e.g. replay.html)", errno.EEXIST)
 
 
 def replay_run(
@@ -29,6 +47,7 @@ def replay_run(
     from ..rundir import load_run
 
     out = check_output_path(path)
+    _refuse_run_file(Path(run_dir), out)
     require_meshcat()
     if count < 1:
         raise ValueError(f"count must be ≥ 1, got {count}")
