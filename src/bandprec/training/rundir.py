@@ -29,7 +29,7 @@ from torch import nn
 from bandprec.errors import CheckpointError, CorruptFileError
 from bandprec.tasks.registry import load_task
 from bandprec.tasks.task import Task
-from bandprec.training.atomic import write_atomic
+from bandprec.training.atomic import RETRY, write_atomic
 from bandprec.training.config import TrainConfig, _json_kind
 
 __all__ = [
@@ -40,6 +40,7 @@ __all__ = [
     "FINAL_MODEL",
     "FORMAT",
     "LOG",
+    "RUN_FILES",
     "TENSORBOARD",
     "RunDir",
     "load_checkpoint",
@@ -56,6 +57,8 @@ CHECKPOINT = "checkpoint.pt"
 FINAL_MODEL = "model.pt"
 EVAL = "eval.json"
 TENSORBOARD = "tensorboard"
+#: The files (and the folder) of a run directory that bandprec writes (``.lock`` aside: :mod:`bandprec.training.runlock`).
+RUN_FILES = (CONFIG, LOG, CHECKPOINT, FINAL_MODEL, EVAL, TENSORBOARD)
 #: The format version of checkpoints and model files (key ``format``).
 FORMAT = 1
 #: The key of a saved dict's checksum (SHA-256 over the rest of its content, see :func:`save_atomic`).
@@ -153,12 +156,13 @@ def _first_non_finite(obj: Any, where: str = "") -> str | None:
     return None
 
 
-def save_atomic(obj: Any, path: str | os.PathLike[str]) -> None:
+def save_atomic(obj: Any, path: str | os.PathLike[str], *, retry: str = RETRY) -> None:
     """``torch.save`` atomically: serialise in memory, write a temporary file beside ``path``, fsync, rename.
 
     A dict gets its checksum (key ``sha256``, see :func:`load_checkpoint`). On any failure the
     temporary file is removed and ``path`` keeps its old content; a failed write (a full disk)
-    raises :class:`~bandprec.errors.WriteError`, an ``OSError`` naming the file.
+    raises :class:`~bandprec.errors.WriteError`, an ``OSError`` naming the file (on a full disk: ending with
+    ``retry``). A device, a directory or a symbolic link at ``path`` is refused (:func:`~bandprec.training.atomic.write_atomic`).
     """
     path = Path(path)
     if isinstance(obj, Mapping):
@@ -166,7 +170,7 @@ def save_atomic(obj: Any, path: str | os.PathLike[str]) -> None:
         obj[CHECKSUM] = _checksum(obj)
     buffer = io.BytesIO()
     torch.save(obj, buffer)
-    write_atomic(path, buffer.getbuffer())
+    write_atomic(path, buffer.getbuffer(), retry=retry)
 
 
 def _load_failure(exc: Exception) -> str:
@@ -268,6 +272,8 @@ def read_run_config(run_dir: str | os.PathLike[str]) -> _RunConfig:
         raise CheckpointError(f"{Path(run_dir)} is not a bandprec run directory (no {CONFIG})") from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{path} is not a valid run config: {exc}") from None
+    except RecursionError:
+        raise CheckpointError(f"{path} is not a valid run config: it is nested too deeply") from None
     if not isinstance(data, dict):
         raise CheckpointError(f"{path} is not a valid run config: it holds {_json_kind(data)}, not a JSON object")
     changes = data.pop("changes", [])
@@ -276,12 +282,14 @@ def read_run_config(run_dir: str | os.PathLike[str]) -> _RunConfig:
     return data, changes
 
 
-def write_run_config(run_dir: str | os.PathLike[str], config: TrainConfig, changes: list[dict[str, Any]]) -> None:
+def write_run_config(
+    run_dir: str | os.PathLike[str], config: TrainConfig, changes: list[dict[str, Any]], *, retry: str = RETRY
+) -> None:
     """Write a run's ``config.json`` atomically: ``config``'s fields and, if any, the ``changes`` of its resumes."""
     data = config.to_dict()
     if changes:
         data["changes"] = changes
-    write_atomic(RunDir(run_dir).config, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
+    write_atomic(RunDir(run_dir).config, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode(), retry=retry)
 
 
 def load_run(run_dir: str | os.PathLike[str]) -> tuple[TrainConfig, Task, nn.Module]:
