@@ -217,6 +217,8 @@ def train(
             "optimizer": copy.deepcopy(optimizer.state_dict()),
             "generator": generator.get_state(),
             "task": copy.deepcopy(schedule.state_dict()),  # the schedule's state (the key of older versions)
+            "task_name": config.task,  # what the model is: a checkpoint loads as a model file (Catcher.load)
+            "task_options": copy.deepcopy(config.task_options),
         }
 
     saved_step = start if checkpoint is not None else None  # the step of the checkpoint on disk
@@ -291,7 +293,9 @@ def train(
         layer.close()
     if step >= config.steps and ranks.lead:
         save_atomic(
-            {"format": FORMAT, "step": step, "task": config.task, "model": model.state_dict()}, files.model
+            {"format": FORMAT, "step": step, "task": config.task, "task_options": config.task_options,
+             "model": model.state_dict()},
+            files.model,
         )
     return RunResult(run_dir, task, model, step, schedule, interrupted=step < config.steps, changes=changes)
 

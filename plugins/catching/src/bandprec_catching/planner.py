@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import numbers
 import os
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
@@ -91,11 +93,14 @@ class Catcher:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None = None) -> Catcher:
-        """Load an exported model (see :func:`export`) or a run directory (its ``config.json`` and final
-        model, else its last checkpoint); no path: the model shipped with the package.
+        """Load a model file (a run's ``model.pt`` or ``checkpoint.pt``, or one written by :func:`export` or
+        :meth:`save`) or a run directory (its ``config.json`` and final model, else its last checkpoint); no
+        path: the model shipped with the package.
 
-        The task options are checked (bounded) before the model is built, and the weights' shapes
-        against that model before they are loaded; a model of another task is refused by name."""
+        A model file carries the task options it was trained with (its scene: mount, bat, ball), and the
+        planner uses them; a file of an older version without them loads for the default scene, with a
+        warning that says so. The task options are checked (bounded) before the model is built, and the
+        weights' shapes against that model before they are loaded; a model of another task is refused by name."""
         if path is None:
             ref = resources.files("bandprec_catching").joinpath(SHIPPED_MODEL)
             if not ref.is_file():
@@ -112,10 +117,19 @@ class Catcher:
                 raise CheckpointError(f"{path} is a run of task {config.task!r}, not a catching model")
             return cls(task, model)
         data = load_checkpoint(path)
-        name = data.get("task", "catching")
-        if name != "catching":
+        name = _file_task(data)
+        if name is not None and name != "catching":
             raise CheckpointError(f"{path} is a model of task {name!r}, not a catching model")
-        options = data.get("task_options", {})
+        options = data.get("task_options")
+        if options is None:  # a file of an older version: its scene is not known
+            default = SceneConfig()
+            warnings.warn(
+                f"{path} holds no task options (written by an older version): it is planned for the default catching "
+                f"scene (the UR10's base at {default.base_position} m, a {1e3 * default.r_ball:g} mm ball; "
+                "docs/catching.md); if it was trained for another, load its run directory instead",
+                stacklevel=2,
+            )
+            options = {}
         if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
             raise CheckpointError(f"{path} holds no valid task options (not a mapping of names)")
         try:
@@ -125,6 +139,12 @@ class Catcher:
         model = task.build_model()
         load_weights(model, data.get("model"), path, "the catching model of its task options")
         return cls(task, model)
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the model as a planner file with its task options (the scene it plans for), atomically."""
+        options = json.loads(json.dumps(dict(self.task.options)))  # plain data, as a run's config.json holds them
+        save_atomic({"format": FORMAT, "task": "catching", "task_options": options, "model": self.model.state_dict()},
+                    Path(path))
 
     @torch.no_grad()
     def plan(
@@ -141,8 +161,11 @@ class Catcher:
         method = ("kinematic" if refine else "none") if isinstance(refine, bool) else refine
         if method not in METHODS:
             raise ValueError(f"refine must be true, false or one of {METHODS}, got {refine!r}")
-        if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not tolerance >= 0:
+        if isinstance(tolerance, (bool, np.bool_)) or not isinstance(tolerance, numbers.Real) or not tolerance >= 0:
             raise ValueError(f"tolerance must be a non-negative number of metres, got {tolerance!r}")
+        if isinstance(iterations, (bool, np.bool_)) or not isinstance(iterations, numbers.Integral) or iterations < 1:
+            raise ValueError(f"iterations must be a positive whole number (passes of the refinement), got {iterations!r}")
+        iterations = int(iterations)
         p0 = np.atleast_2d(np.asarray(p0, dtype=np.float64))
         v0 = np.atleast_2d(np.asarray(v0, dtype=np.float64))
         if p0.ndim != 2 or p0.shape[1] != 3 or p0.shape != v0.shape or len(p0) == 0:
@@ -221,6 +244,16 @@ def _reasons(
             if refined is not None and not refined[i]:
                 reason[i] += "; our refinement did not converge (the arm cannot reach the catch point with that bat axis)"
     return np.array(reason, dtype=str)
+
+
+def _file_task(data: Mapping[str, object]) -> str | None:
+    """The task a model file or checkpoint names: ``task_name`` (a checkpoint, whose ``task`` is its schedule's
+    state), else ``task`` where it is a name; None where the file names none (a checkpoint of an older version)."""
+    for key in ("task_name", "task"):
+        name = data.get(key)
+        if isinstance(name, str):
+            return name
+    return None
 
 
 def _run_task(run_dir: Path) -> str | None:
