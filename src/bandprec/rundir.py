@@ -193,6 +193,12 @@ def _check_records(path: Path) -> None:
         if not zipfile.is_zipfile(path):
             return
         with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():  # torch.save stores its records: a compressed one could inflate to GBs
+                if info.compress_type != zipfile.ZIP_STORED:
+                    raise CorruptFileError(
+                        f"{path} is not a readable bandprec checkpoint: its record {info.filename} is compressed "
+                        f"(method {info.compress_type}), which torch.save never writes; the file is crafted or damaged"
+                    )
             for info in archive.infolist():
                 if info.CRC == 0:
                     continue
@@ -200,6 +206,8 @@ def _check_records(path: Path) -> None:
                 with archive.open(info) as fh:  # reading to the end checks the CRC-32
                     while fh.read(1 << 20):
                         pass
+    except CorruptFileError:
+        raise
     except zipfile.BadZipFile as exc:
         if name is not None and "CRC-32" in str(exc):
             raise CorruptFileError(
@@ -217,12 +225,41 @@ def _check_records(path: Path) -> None:
         ) from None
 
 
+def _overlap(t: torch.Tensor) -> str | None:
+    """Why a loaded tensor's layout is not that of a saved tensor (``None`` if it is): elements that share memory (a
+    stride of 0, an expanded or crafted view, which the next copy or check of it would allocate in full).
+    ``torch.load`` builds such a view without allocating it."""
+    dims = sorted((stride, size) for size, stride in zip(t.shape, t.stride()) if size > 1)
+    span = 1  # the elements a dense layout of the dimensions seen so far spans
+    for stride, size in dims:
+        if stride < span:
+            return f"its elements overlap in memory (shape {tuple(t.shape)}, strides {tuple(t.stride())})"
+        span = stride * size
+    return None  # torch.load itself refuses a view beyond its storage: a dense one holds at most the stored bytes
+
+
+def _check_layouts(obj: Any, path: Path, where: str = "") -> None:
+    """Refuse a loaded file whose tensors are not dense and within their storage (:func:`_overlap`): every tensor
+    then occupies at most the bytes stored for it in the file, so no later step allocates more than the file holds."""
+    if isinstance(obj, torch.Tensor):
+        problem = _overlap(obj)
+        if problem is not None:
+            raise CorruptFileError(
+                f"{path} is not a readable bandprec checkpoint: its tensor '{where or 'the tensor'}' is not a dense "
+                f"tensor: {problem}; the file is crafted or damaged"
+            )
+        return
+    items: Any = obj.items() if isinstance(obj, Mapping) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
+    for key, value in items:
+        _check_layouts(value, path, f"{where}/{key}" if where else str(key))
+
+
 def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Load a checkpoint or model file safely (``weights_only=True``) and check it.
 
     A file with a checksum (key ``sha256``, written by :func:`save_atomic`) must match it; every
-    file, with or without one, must pass the CRC-32 checks of its zip records and hold finite
-    floating tensors. Otherwise, and for a file that is no bandprec file,
+    file, with or without one, must pass the CRC-32 checks of its zip records (stored, not compressed) and hold
+    finite floating tensors, each dense and within its storage (no stride-0 view that a check would expand). Otherwise, and for a file that is no bandprec file,
     :class:`~bandprec.errors.CheckpointError` (``CorruptFileError`` for a damaged one). The result
     is the saved dict without its checksum.
     """
@@ -238,6 +275,7 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
         ) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a bandprec checkpoint of format {FORMAT}")
+    _check_layouts(data, path)  # before the checksum and the finiteness check read (and copy) the tensors
     stored = data.pop(CHECKSUM, None)
     if stored is not None:
         actual = _checksum(data)
