@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from pathlib import Path
 
@@ -98,24 +99,26 @@ def _cell(args: argparse.Namespace):
     from .envelope import Cell
 
     d = Cell()
+    for flag in ("restitution", "friction", "ball_radius", "bat_delay"):
+        value = getattr(args, flag)
+        if value is not None and not math.isfinite(value):
+            raise ValueError(f"--{flag.replace('_', '-')} must be a finite number, got {value}")
     if args.ball_radius is not None and not 0 < args.ball_radius < 1000:
         raise ValueError(f"--ball-radius must be a positive number of millimetres, got {args.ball_radius}")
-    return Cell(
+    cell = Cell(
         d.cone if args.cone is None else args.cone,
         d.restitution if args.restitution is None else args.restitution,
         d.friction if args.friction is None else args.friction,
         None if args.ball_radius is None else args.ball_radius * 1e-3,
         d.bat_delay if args.bat_delay is None else args.bat_delay * 1e-3,
     )
+    cell.contact()  # the contact settings' ranges (ContactConfig), before any work is done
+    return cell
 
 
 def _single_cell(args: argparse.Namespace) -> bool:
     """Whether the command line names one contact setting."""
     return any(getattr(args, k) is not None for k in ("restitution", "friction", "cone", "ball_radius", "bat_delay"))
-
-
-def _contact(args: argparse.Namespace):
-    return _cell(args).contact()
 
 
 def add_simulate(subparsers: argparse._SubParsersAction) -> None:
@@ -150,8 +153,16 @@ def _simulate(args: argparse.Namespace) -> int:
     from .envelope import default_envelope, simulate_envelope
     from .planner import Catcher
 
+    from .simulation import usable_cores
+
     if args.throws < 1:
         raise ValueError(f"--throws must be a positive number, got {args.throws}")
+    if args.workers < 0:
+        raise ValueError(f"--workers must be 0 or more, got {args.workers}")
+    cores = usable_cores()
+    if args.workers > cores:
+        print(f"--workers {args.workers}: {cores} cores are usable here, so {cores} processes simulate", file=sys.stderr)
+        args.workers = cores
     if args.json:
         _check_output_file(args.json, "--json")
     if args.html:
@@ -194,8 +205,9 @@ def _simulate(args: argparse.Namespace) -> int:
     print(f"impact speed relative to the bat: mean {summary['impact_speed_mean']:.2f} m/s "
           f"(normal component {summary['impact_normal_speed_mean']:.2f} m/s)")
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(summary, fh, indent=2)
+        from bandprec.atomic import write_atomic
+
+        write_atomic(args.json, (json.dumps(summary, indent=2) + "\n").encode())  # a failure names the file
     if args.html:
         from .replay import write_replays
 
@@ -247,6 +259,7 @@ def _run(args: argparse.Namespace) -> int:
     tolerance = CATCH_TOLERANCE if args.tolerance is None else args.tolerance * 1e-3
     if not tolerance >= 0:
         raise ValueError(f"--tolerance must be a non-negative number of millimetres, got {args.tolerance}")
+    cell = _cell(args)  # the contact flags are checked before any work is done
     catcher = Catcher.load(args.model)
     plan = catcher.plan(np.array([args.position]), np.array([args.velocity]), refine=args.refine, tolerance=tolerance)
     if not plan.served[0]:
@@ -262,7 +275,6 @@ def _run(args: argparse.Namespace) -> int:
     if args.plot or args.html:
         from .simulation import simulate
 
-        cell = _cell(args)
         result = simulate(plan, cell.contact(), cell.scene(plan.scene), record=True, engine=args.engine)
         recording = result.recordings[0] if result.recordings else None
         if result.touched[0]:
@@ -278,7 +290,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.html:
         from .replay import replay_html
 
-        replay = replay_html(plan, args.html, 0, result, contact=_contact(args))
+        replay = replay_html(plan, args.html, 0, result, contact=cell.contact())
         print(f"written {replay.path} ({replay.size / 1e6:.1f} MB, {replay.duration:.2f} s; open it in a browser)")
     if not plan.ok[0]:
         print(f"this plan is not expected to catch: {plan.reason[0]}")

@@ -12,9 +12,11 @@ writes the MJCF of the bat (a ring of capsules) and the ball.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib
 import math
+import numbers
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
@@ -59,14 +61,25 @@ class ContactConfig:
     bat_delay: float = 0.0  #: s, the bat's timing error: it runs its plan this much late (< 0: early)
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # NaN passes every comparison below, and an infinite hold never ends
+            value = getattr(self, f.name)
+            if f.name == "cone":
+                continue
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+                raise ValueError(f"contact setting {f.name} must be a finite number, got {value!r}")
         if not 0.0 < self.restitution < 1.0:
             raise ValueError(f"restitution must lie in (0, 1), got {self.restitution!r}")
         if not self.contact_time >= 8 * self.timestep:
             raise ValueError(
                 f"contact_time {self.contact_time} s needs at least 8 physics steps: timestep ≤ {self.contact_time / 8} s"
             )
-        if min(self.friction, self.torsional_friction, self.rolling_friction) < 0 or self.ball_inertia <= 0:
-            raise ValueError("friction coefficients must be ≥ 0 and ball_inertia > 0")
+        for name in ("friction", "torsional_friction", "rolling_friction"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"contact setting {name} must be ≥ 0, got {getattr(self, name)!r}")
+        if self.ball_inertia <= 0:
+            raise ValueError(f"contact setting ball_inertia must be > 0, got {self.ball_inertia!r}")
+        if not isinstance(self.segments, numbers.Integral):
+            raise ValueError(f"contact setting segments must be a whole number, got {self.segments!r}")
         if self.segments < 8 or self.hold < 0 or self.seat_tolerance <= 0:
             raise ValueError("segments must be ≥ 8, hold ≥ 0 and seat_tolerance > 0")
         if min(self.timestep, self.rest_speed, self.approach) <= 0:

@@ -46,6 +46,14 @@ class SceneConfig:
     ball_mass: float = 0.057
 
     def __post_init__(self) -> None:
+        numbers = {"bat_offset": self.bat_offset, "r_major": self.r_major, "r_minor": self.r_minor,
+                   "r_ball": self.r_ball, "ball_mass": self.ball_mass}
+        if len(self.base_position) != 3:
+            raise ValueError(f"base_position must hold 3 numbers, got {self.base_position!r}")
+        numbers.update({f"base_position[{i}]": v for i, v in enumerate(self.base_position)})
+        for name, value in numbers.items():  # NaN passes every comparison below
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"scene setting {name} must be a finite number, got {value!r}")
         if not self.r_minor + self.r_ball > self.r_major:
             raise ValueError(
                 f"the ball falls through the bat: r_minor + r_ball = {self.r_minor + self.r_ball} m "

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -57,6 +58,7 @@ __all__ = [
     "simulate_one",
     "simulate_settings",
     "subset",
+    "usable_cores",
 ]
 
 
@@ -81,6 +83,14 @@ CHUNK = 25
 
 #: Progress callback: (throws simulated so far, throws in all).
 Progress = Callable[[int, int], None]
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, where the system tells it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - macOS, Windows
+        return max(1, os.cpu_count() or 1)
 
 
 def simulate(
@@ -111,11 +121,13 @@ def simulate_settings(
     progress: Progress | None = None,
 ) -> list[SimulationResult]:
     """:func:`simulate` of the same plan under several (contact, scene) settings, one result each, all
-    throws of all settings shared out over ``workers`` processes in one pool."""
+    throws of all settings shared out over ``workers`` processes in one pool (at most :func:`usable_cores`:
+    more processes than cores only compete for them)."""
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
         raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
+    workers = min(workers, usable_cores())
     n = len(plan.q)
     served = plan.ok if plan.served is None else plan.served  # plans that are not ok are simulated too
     size = CHUNK if engine == "mujoco" else 1
