@@ -15,6 +15,7 @@ falls, and each sample's radius follows the ratio of actual to predicted decreas
 
 from __future__ import annotations
 
+import numbers
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -42,7 +43,10 @@ class Solution:
     loss: np.ndarray  #: [B] the final f_b
     initial_loss: np.ndarray  #: [B] f_b at the initial guess
     iterations: np.ndarray  #: [B] accepted steps
-    converged: np.ndarray  #: [B] bool: the relative decrease fell below the tolerance
+    #: [B] bool: a stationary point (a local minimum of f_b; it may still hold a large loss, as for a target
+    #: out of reach that the arm points at): a step inside the trust region lowered f_b by less than the
+    #: tolerance relative to it, or no step is accepted down to a vanishing radius
+    converged: np.ndarray
     seconds: float  #: wall time of the whole solve
     history: list[np.ndarray] = field(default_factory=list)  #: f after every iteration, [B] each
 
@@ -70,14 +74,21 @@ def solve(
     add curvature for a part of ``task_loss`` and are weighted like it. ``task_loss(q)`` maps
     a float64 tensor ``[B, T, D]`` to ``[B]``. ``data``: per-sample data of task terms.
     ``radius``: the initial trust radius in radians per knot; ``memory``: secant pairs kept
-    for the curvature of ``task_loss``. A sample has converged once an accepted step
-    lowers its loss by less than ``tolerance`` relative to it.
+    for the curvature of ``task_loss``. A sample has converged once an accepted step inside its
+    trust region (not cut short by the radius) lowers its loss by less than ``tolerance``
+    relative to it. ``q``, ``q_start`` and ``data`` must be finite, T ≥ 2, ``max_iterations`` ≥ 0.
     """
     q = np.array(q.detach().numpy() if isinstance(q, torch.Tensor) else q, dtype=np.float64)
     q_start = np.asarray(q_start.detach().numpy() if isinstance(q_start, torch.Tensor) else q_start, dtype=np.float64)
     if q.ndim != 3 or q.shape[2] != robot.dof:
         raise ValueError(f"q must have shape [B, T, {robot.dof}], got {list(q.shape)}")
     bsz, knots, dof = q.shape
+    if knots < 2:
+        raise ValueError(f"q needs at least T = 2 knots, as the layer does, got T = {knots}")
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, numbers.Integral) or max_iterations < 0:
+        raise ValueError(f"max_iterations must be a whole number ≥ 0, got {max_iterations!r}")
+    if isinstance(tolerance, bool) or not isinstance(tolerance, numbers.Real) or not 0 <= tolerance < 1:
+        raise ValueError(f"tolerance must be a number in [0, 1), got {tolerance!r}")
     if q_start.shape == (bsz, dof):
         q_start = np.repeat(q_start[:, None], 2, axis=1)
     if q_start.shape != (bsz, 2, dof):
@@ -95,6 +106,9 @@ def solve(
         raise ValueError("curvature-only terms stand for a part of task_loss, but no task_loss was given")
     arrays = {k: np.asarray(v.detach().numpy() if isinstance(v, torch.Tensor) else v, dtype=np.float64)
               for k, v in (data or {}).items()}
+    for name, array in (("q", q), ("q_start", q_start), *((f"data[{k!r}]", v) for k, v in arrays.items())):
+        if not np.isfinite(array).all():
+            raise ValueError(f"{name} must be finite; it holds NaN or infinity")
     spec = Backward(robot, dt, terms, 0.0, "none", True, None, None)  # dt checked there
 
     def evaluate(x: np.ndarray, need_gradient: bool) -> tuple[np.ndarray, np.ndarray | None, list[np.ndarray]]:
@@ -143,7 +157,9 @@ def solve(
                 d, y = -s[b], g_new[b] - g_task[b]
                 if float(d @ y) > 1e-12 * np.linalg.norm(d) * np.linalg.norm(y):
                     pairs[b] = (pairs[b] + [(d, y)])[-memory:]
-            converged[b] = (f[b] - f_new[b]) <= tolerance * max(abs(f[b]), 1e-300)
+            # a small decrease means convergence only for a step inside the region (the model's own minimum): a step
+            # the radius cuts short is still on its way (a far target: f ~ 1e15 falls by a tiny fraction per step)
+            converged[b] = (f[b] - f_new[b]) <= tolerance * max(abs(f[b]), 1e-300) and not steps.bounded[b]
         converged |= ~accept & (radius_b <= 1e-12 * np.sqrt(knots))
         iterations += accept
         keep = accept[:, None, None]
