@@ -126,7 +126,7 @@ class OfflineWindow:
         compress = bool(self.options.get("compress", True))
         if compress:
             blob = gzip.compress(blob, compresslevel=6, mtime=0)
-        scene = json.dumps({"compressed": compress, "data": base64.b64encode(blob).decode("ascii")})
+        scene = _script_json({"compressed": compress, "data": base64.b64encode(blob).decode("ascii")})
         return _page(scene, self.options)
 
 
@@ -210,11 +210,18 @@ _SCRIPT = r"""
 """
 
 
+def _script_json(value: Any) -> str:
+    """``value`` as JSON that is inert inside a ``<script>`` element: ``<``, ``>`` and ``&`` (which only strings can hold)
+    as ``\\u`` escapes, so that no ``</script>`` ends it early and no ``<!--`` (with a ``<script``, as in a run directory
+    named ``x<!--<script>``) turns the rest of the page into script; non-ASCII is escaped by ``json.dumps`` too."""
+    return json.dumps(value).replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
+
+
 def _page(scene: str, options: dict[str, Any]) -> str:
     """The HTML page: the packed ``scene``, meshcat's viewer, and the script that applies the scene and ``options``."""
     title = str(options.get("title", "replay"))
     settings = {"title": title, "camera": options.get("camera") or dataclasses.asdict(Camera((3.0, -3.0, 2.0), (0.0, 0.0, 0.5)))}
-    script = _SCRIPT % {"options": json.dumps(settings).replace("</", "<\\/"), "commands_id": _COMMANDS_ID}
+    script = _SCRIPT % {"options": _script_json(settings), "commands_id": _COMMANDS_ID}
     return (
         "<!DOCTYPE html>\n<html>\n<head>\n<meta charset=\"utf-8\">\n"
         f"<title>{html.escape(title)}</title>\n<style>{_STYLE}</style>\n</head>\n<body>\n"
