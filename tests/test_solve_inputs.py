@@ -40,8 +40,9 @@ def test_a_target_far_out_of_reach_is_not_converged_while_the_arm_still_moves():
 
 
 def test_converged_means_stationary_reachable_or_not():
-    """A reachable target converges (to a loss the dynamics terms dominate in 0.1 s); one 3 m away (the UR10 reaches 1.3 m) converges too, with the
-    arm stretched towards it: converged says the solve ended at a stationary point, the loss says how good it is."""
+    """A reachable target converges (to a loss the dynamics terms dominate in 0.1 s); one 3 m away (the UR10 reaches
+    1.3 m) converges too, with the arm stretched towards it: converged says the solve ended at a stationary point,
+    the loss says how good it is."""
     near = _reach([0.9, 0.3, 0.5])
     assert near.converged[0] and near.loss[0] < 0.5 * near.initial_loss[0]
     out_of_reach = _reach([3.0, 0.0, 0.0])

@@ -258,9 +258,10 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Load a checkpoint or model file safely (``weights_only=True``) and check it.
 
     A file with a checksum (key ``sha256``, written by :func:`save_atomic`) must match it; every
-    file, with or without one, must pass the CRC-32 checks of its zip records (stored, not compressed) and hold
-    finite floating tensors, each dense and within its storage (no stride-0 view that a check would expand). Otherwise, and for a file that is no bandprec file,
-    :class:`~bandprec.errors.CheckpointError` (``CorruptFileError`` for a damaged one). The result
+    file, with or without one, must pass the CRC-32 checks of its zip records (stored, not compressed) and
+    hold finite floating tensors, each dense (no stride-0 view that a check would expand). Otherwise, and for
+    a file that is no bandprec file, :class:`~bandprec.errors.CheckpointError` (``CorruptFileError`` for a
+    damaged or crafted one). The result
     is the saved dict without its checksum.
     """
     path = Path(path)

@@ -128,8 +128,9 @@ def test_simulate_caps_its_workers_at_the_usable_cores(monkeypatch, capsys):
 
 
 def test_simulate_settings_caps_its_pool(monkeypatch, shipped):
-    import bandprec.workers
     from bandprec_catching.simulation import CHUNK, simulate_settings, usable_cores
+
+    import bandprec.workers
 
     started = []
 

@@ -22,7 +22,7 @@ def add(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--position", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
         help="ball position at t = 0 (m), in the world frame of the catching scene: z up, the UR10's base at "
-        "(0.2, 0.3, -0.03) (docs/catching.md)",
+        "(0.2, 0.3, -0.03) in the default scene (a model file carries its own; docs/catching.md)",
     )
     p.add_argument(
         "--velocity", type=float, nargs=3, required=True, metavar=("VX", "VY", "VZ"),
@@ -152,7 +152,6 @@ def _simulate(args: argparse.Namespace) -> int:
     from .ball import sample_throws
     from .envelope import default_envelope, simulate_envelope
     from .planner import Catcher
-
     from .simulation import usable_cores
 
     if args.throws < 1:
