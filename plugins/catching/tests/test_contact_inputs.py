@@ -120,33 +120,12 @@ def test_simulate_caps_its_workers_at_the_usable_cores(monkeypatch, capsys):
 
     monkeypatch.setattr(envelope, "simulate_envelope", record)
     cores = usable_cores()
-    assert cores == len(os.sched_getaffinity(0))
+    if hasattr(os, "sched_getaffinity"):
+        assert cores == len(os.sched_getaffinity(0))
     main(["simulate", "--throws", "1", "--restitution", "0.3", "--workers", str(cores + 1000)])
     err = capsys.readouterr().err
     assert seen == [cores] and f"--workers {cores + 1000}: {cores} cores are usable here" in err
     assert main(["simulate", "--throws", "1", "--workers", "-1"]) == 2
-
-
-def test_simulate_settings_caps_its_pool(monkeypatch, shipped):
-    from bandprec_catching.simulation import CHUNK, simulate_settings, usable_cores
-
-    import bandprec.workers
-
-    started = []
-
-    class Pool:
-        def __init__(self, fn, helpers):
-            started.append(helpers)
-            raise KeyboardInterrupt
-
-    if usable_cores() < 2:
-        pytest.skip("one usable core: no pool to cap")
-    monkeypatch.setattr(bandprec.workers, "BatchWorkers", Pool)
-    throws = sample_throws(2 * CHUNK, torch.Generator().manual_seed(0)).numpy()
-    plan = shipped.plan(throws[:, :3], throws[:, 3:], refine=False)
-    with pytest.raises(KeyboardInterrupt):
-        simulate_settings(plan, [(ContactConfig(), None)] * 100, workers=1000)  # 200 jobs
-    assert started == [min(usable_cores(), 200) - 1]  # helpers beside this process
 
 
 def test_a_failed_json_write_names_the_file(tmp_path, monkeypatch, capsys):

@@ -138,7 +138,10 @@ def add_simulate(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     p.add_argument("--html", metavar="DIR", help="write interactive 3-D replays of the first throw of each verdict to DIR "
                    "(throw_0007_caught.html, …); needs pip install 'bandprec[viz]'")
-    p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="processes (default: the cores, at most 4)")
+    from .simulation import usable_cores
+
+    p.add_argument("--workers", type=int, default=min(4, usable_cores()),
+                   help="processes (default: the usable cores, at most 4; more than those are capped)")
     _contact_arguments(p, envelope=True)
     p.set_defaults(func=_simulate)
 

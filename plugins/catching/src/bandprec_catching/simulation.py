@@ -121,13 +121,12 @@ def simulate_settings(
     progress: Progress | None = None,
 ) -> list[SimulationResult]:
     """:func:`simulate` of the same plan under several (contact, scene) settings, one result each, all
-    throws of all settings shared out over ``workers`` processes in one pool (at most :func:`usable_cores`:
-    more processes than cores only compete for them)."""
+    throws of all settings shared out over ``workers`` processes in one pool (``bandprec simulate`` caps them at
+    :func:`usable_cores`: more processes than cores only compete for them)."""
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
         raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
-    workers = min(workers, usable_cores())
     n = len(plan.q)
     served = plan.ok if plan.served is None else plan.served  # plans that are not ok are simulated too
     size = CHUNK if engine == "mujoco" else 1
