@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from bandprec._native.kernels import usable_cores
 from bandprec_catching.interpolation import joint_path
 from bandprec_catching.physics.contact import ContactConfig, contact_model, measure_restitution
 from bandprec_catching.physics.driver import (
@@ -57,6 +58,7 @@ __all__ = [
     "simulate_one",
     "simulate_settings",
     "subset",
+    "usable_cores",
 ]
 
 
@@ -81,6 +83,8 @@ CHUNK = 25
 
 #: Progress callback: (throws simulated so far, throws in all).
 Progress = Callable[[int, int], None]
+
+
 
 
 def simulate(
@@ -111,7 +115,8 @@ def simulate_settings(
     progress: Progress | None = None,
 ) -> list[SimulationResult]:
     """:func:`simulate` of the same plan under several (contact, scene) settings, one result each, all
-    throws of all settings shared out over ``workers`` processes in one pool."""
+    throws of all settings shared out over ``workers`` processes in one pool (``bandprec simulate`` caps them at
+    :func:`usable_cores`: more processes than cores only compete for them)."""
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
