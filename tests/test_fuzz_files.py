@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Callable
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -185,7 +186,7 @@ def test_a_run_with_a_damaged_file_is_refused_or_evaluates_the_same(toy_run, tmp
 def catching_files(tmp_path_factory) -> dict[str, Path]:
     """The shipped catching model, as shipped (no checksum) and saved with a checksum, each a copy."""
     planner = pytest.importorskip("bandprec_catching.plan.planner")
-    shipped = Path(planner.__file__).parent / planner.SHIPPED_MODEL
+    shipped = Path(str(resources.files("bandprec_catching").joinpath(planner.SHIPPED_MODEL)))  # as Catcher.load finds it
     if not shipped.is_file():
         pytest.skip("this installation ships no catching model")
     folder = tmp_path_factory.mktemp("fuzz-catcher")
