@@ -55,17 +55,8 @@ from bandprec.training.runlock import RunLock
 from bandprec.training.runlog import RESUME_RETRY, RunLog
 
 __all__ = [
-    "CheckpointError",
-    "RunResult",
-    "TrainConfig",
-    "build_layer",
-    "load_checkpoint",
-    "load_config",
-    "load_run",
-    "read_run_config",
-    "resolve_config",
-    "save_atomic",
-    "train",
+    "CheckpointError", "RunResult", "TrainConfig", "build_layer", "load_checkpoint", "load_config", "load_run",
+    "read_run_config", "resolve_config", "save_atomic", "train",
 ]
 
 #: A step whose loss exceeds this multiple of the median over the last BLOWUP_WINDOW steps stops the run.
