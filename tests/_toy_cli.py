@@ -103,4 +103,4 @@ if __name__ == "__main__":
     ready = os.environ.get("FAULT_READY")
     if ready:
         Path(ready).touch()
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(main())  # as the console script calls it: the process's command (a Ctrl-C at its exit: 130)

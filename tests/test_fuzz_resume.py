@@ -116,8 +116,10 @@ def reference(every: int) -> Reference:
 
 
 #: how a run is stopped: a signal after a delay (s) from the end of its imports, a SIGKILL right after its N-th step, or
-#: a SIGKILL in the middle of its N-th write (early ones more often; a part of it: a fraction, or a few bytes)
+#: a SIGKILL in the middle of its N-th write (early ones more often; a part of it: a fraction, or a few bytes); or a
+#: SIGKILL once a second writer (a train, a resume, an eval of the same run directory) was refused while it ran
 kills = st.one_of(
+    st.tuples(st.just("rival"), st.sampled_from(["train", "resume", "eval"])),
     st.tuples(st.just("signal"), st.floats(0.0, 1.5), st.sampled_from([signal.SIGKILL, signal.SIGKILL, signal.SIGINT])),
     st.tuples(st.just("step"), st.integers(1, LONGEST)),
     st.tuples(
@@ -136,6 +138,7 @@ class KillAndResume(RuleBasedStateMachine):
         self.ref: Reference | None = None
         self.changes: list[dict] = []  # what config.json's changes must be
         self.trace: list[str] = []  # what happened, for a failure's message
+        self.rival: tuple[int, str] | None = None  # a second writer's pid and its outcome (exit code, stderr)
 
     # -- running ---------------------------------------------------------------------------------------------------
 
@@ -154,8 +157,8 @@ class KillAndResume(RuleBasedStateMachine):
         ready = self.tmp / "ready"
         ready.unlink(missing_ok=True)
         env["FAULT_READY"] = str(ready)
-        if kill[0] == "signal":
-            env["FAULT_STEP_SLEEP"] = "0.03"
+        if kill[0] in ("signal", "rival"):
+            env["FAULT_STEP_SLEEP"] = "0.03" if kill[0] == "signal" else "0.05"
         elif kill[0] == "step":
             env["FAULT_KILL_STEP"] = str(start + kill[1])
         else:
@@ -170,12 +173,31 @@ class KillAndResume(RuleBasedStateMachine):
                 time.sleep(kill[1])
                 with contextlib.suppress(ProcessLookupError):
                     proc.send_signal(kill[2])
+            elif kill[0] == "rival":
+                self._rival(proc, kill[1])
             out, err = proc.communicate(timeout=120)
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.communicate()
         return proc.returncode, out, err
+
+    def _rival(self, proc: subprocess.Popen, which: str) -> None:
+        """While ``proc`` trains (it holds the run directory's lock, its config.json is written), a second
+        writer in this process: it must be refused at once, naming the directory and ``proc``; then a SIGKILL."""
+        self.rival = None
+        lock, deadline = self.run.path / ".lock", time.monotonic() + 60
+        while proc.poll() is None and time.monotonic() < deadline:
+            if lock.exists() and lock.read_text().startswith(f"{proc.pid} ") and self.run.config.exists():
+                args = {"train": ["train", "toy", "--out", str(self.run.path), "--steps", "3", "--seed", "1", "--quiet"],
+                        "resume": ["train", "toy", "--out", str(self.run.path), "--resume", "--quiet"],
+                        "eval": ["eval", str(self.run.path)]}[which]
+                code, _, err = run_here(args)
+                self.rival = (proc.pid, code, err)
+                break
+            time.sleep(0.01)
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGKILL)
 
     def _train(self, steps: int, kill: tuple | None, with_config: bool) -> None:
         args, resume = self._args(steps, with_config)
@@ -194,6 +216,12 @@ class KillAndResume(RuleBasedStateMachine):
                 assert code in (0, 130, -signal.SIGINT) and (code == -signal.SIGINT or "Traceback" not in err), err
             else:
                 assert code in (0, -signal.SIGKILL) and "Traceback" not in err, f"exit code {code}: {err}"
+            if kill[0] == "rival":  # the second writer was refused at once, in one line naming the holder
+                event(f"second writer ({kill[1]}) {'met' if self.rival else 'missed'} the run")
+                if self.rival is not None:
+                    pid, rival_code, rival_err = self.rival
+                    assert rival_code == 2 and len(rival_err.splitlines()) == 1, rival_err
+                    assert f"{self.run.path} is in use by another bandprec process (pid {pid}" in rival_err, rival_err
         # config.json: written (atomically) once the checkpoint fits, with this resume's change appended
         if self.run.config.exists():
             saved = json.loads(self.run.config.read_text())
