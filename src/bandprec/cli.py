@@ -131,7 +131,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     run_dir = _path(args.run_dir, "the run directory")
     out = RunDir(run_dir).eval
     # locked: no run trains there while its model is evaluated and eval.json written
-    with RunLock(run_dir, "eval") if RunDir(run_dir).config.is_file() else contextlib.nullcontext():
+    with RunLock(run_dir, "eval", note=False) if RunDir(run_dir).config.is_file() else contextlib.nullcontext():
         config, task, model = load_run(run_dir)
         metrics = task.evaluate(model, task.test_inputs())
         write_atomic(out, (json.dumps(metrics, indent=2) + "\n").encode())  # before printing: `| head` may close stdout

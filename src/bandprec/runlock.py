@@ -60,12 +60,16 @@ def _holder(text: str) -> tuple[int | None, str]:
 class RunLock:
     """The lock of the directory ``path`` for ``what`` (``"train"``, ``"eval"``, ``"sweep"``), held between
     :meth:`acquire` and :meth:`release` (or as a context manager). Acquiring twice in one process is refused
-    as it is for another process."""
+    as it is for another process. ``note``: print the note on a lock taken over (:attr:`taken_over` holds it
+    either way)."""
 
-    def __init__(self, path: str | os.PathLike[str], what: str) -> None:
+    def __init__(self, path: str | os.PathLike[str], what: str, *, note: bool = True) -> None:
         self.path = Path(path)
         self.file = self.path / LOCK
         self.what = what
+        self.note = note
+        #: the pid of the last holder, where it ended without releasing the lock
+        self.taken_over: int | None = None
         self._fd: int | None = None
 
     @property
@@ -93,7 +97,9 @@ class RunLock:
                 raise RunDirBusy(self._busy_message(fd), errno.EBUSY) from None
             previous = os.pread(fd, 4096, 0).decode("utf-8", "replace")
             pid, what = _holder(previous)
-            if pid is not None and pid != os.getpid():  # a note, not a warning: after a kill this is how it goes on
+            if pid is not None and pid != os.getpid():
+                self.taken_over = pid
+            if self.taken_over is not None and self.note:  # a note, not a warning: after a kill this is how it goes on
                 print(f"bandprec: note: {self.path}: the last {what or 'bandprec'} process there (pid {pid}) ended "
                       "without releasing its lock (killed?); taking the lock over", file=sys.stderr, flush=True)
             record = f"{os.getpid()} {self.what}\n".encode()
