@@ -7,32 +7,20 @@ banded Gauss–Newton matrix of the dynamic loss (Hasselbring, Frese, Röfer, Se
 Importing bandprec changes nothing outside it: no environment variable, no allocator setting. The
 allocator tuning that makes a backward ≈ 1.5 × faster is the explicit call :func:`keep_freed_memory`
 (the ``bandprec`` command makes it; docs/layer.md, "Memory").
+
+The public names load on first use (PEP 562): ``import bandprec`` and ``import bandprec.cli`` import
+neither torch nor Pinocchio, so the command starts at once and an interrupt while it loads is a clean
+exit; the first name asked for loads them all, as one import of the whole API.
 """
 
-from bandprec import errors, layer, linalg, model, residuals, tasks, training
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
 from bandprec._compat import install_aliases as _install_aliases
-from bandprec._native import kernels, memory
-from bandprec._native.memory import keep_freed_memory
-from bandprec.errors import BandprecError, CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError
-from bandprec.layer import workers
-from bandprec.layer.backward import StartGradient
-from bandprec.layer.dynamics_layer import DynamicsLayer
-from bandprec.layer.step_memory import StepMemory
-from bandprec.linalg import band
-from bandprec.linalg.band import NotPositiveDefiniteError
-from bandprec.linalg.trust_region import TrustRegion
-from bandprec.model import dynamics, robots
-from bandprec.model.kinematics import Kinematics
-from bandprec.model.robot import Robot
-from bandprec.residuals import stencil
-from bandprec.residuals.base import Residual, ResidualContext, RowScaled
-from bandprec.residuals.dynamics_terms import TerminalBraking, TorqueEffort, TorqueLimit, VelocityLimit, default_residuals
-from bandprec.residuals.frame_terms import FrameAxis, FramePosition, FrameVelocity
-from bandprec.solver import Solution, solve
-from bandprec.tasks import metrics, schedule
-from bandprec.tasks.registry import available_tasks, load_task, register_task
-from bandprec.tasks.schedule import Schedule
-from bandprec.tasks.task import Task, Trajectory
+
+if TYPE_CHECKING:  # the names, for type checkers and readers; at run time they load on first use
+    from bandprec._api import *  # noqa: F403
 
 _install_aliases()
 __version__ = "0.1.0"
@@ -88,3 +76,21 @@ __all__ = [
     "training",
     "workers",
 ]
+
+
+def _load() -> None:
+    """Import the whole public API (bandprec._api) into this namespace."""
+    from bandprec import _api
+
+    globals().update({name: getattr(_api, name) for name in __all__})
+
+
+def __getattr__(name: str) -> Any:
+    if name in __all__:
+        _load()
+        return globals()[name]
+    raise AttributeError(f"module 'bandprec' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
