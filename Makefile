@@ -2,21 +2,41 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
+PIP := $(BIN)/python -m pip
 STAMP := $(VENV)/.installed
+DEMO_STAMP := $(VENV)/.demo-installed
 PLUGINS := $(wildcard plugins/*/pyproject.toml)
+SOURCES := pyproject.toml setup.py tools/build_backend.py $(wildcard src/bandprec/csrc/*) $(PLUGINS)
+# torch==2.13.0: the CPU build that lies on this machine (an unpinned torch pulls a CUDA build; elsewhere
+# pip install torch --index-url https://download.pytorch.org/whl/cpu, README "Install").
+TORCH := torch==2.13.0
+SHELL := /bin/bash
+.SHELLFLAGS := -o pipefail -ec
+# pip's build output only shows with -v: keep its steps and bandprec's own build lines (the kernels), log the rest
+SHOWN = 2>&1 | tee -a $(VENV)/install.log | grep --line-buffered -E '^(Collecting|Obtaining|Installing|Successfully)|bandprec:|ERROR|rror:'
 
-.PHONY: all install test fuzz demo bench bench-step-control bench-crocoddyl results clean
+.PHONY: all install test fuzz demo wheels wheels-smoke bench bench-step-control bench-crocoddyl results clean
 
 all: test
 
-# torch==2.13.0 first: the CPU build that lies on this machine (an unpinned torch pulls a CUDA build).
-# pip install -e . also compiles bandprec._kernels (setup.py; a C++ compiler and PyPI's libpinocchio headers).
-$(STAMP): pyproject.toml setup.py $(wildcard src/bandprec/csrc/*) $(PLUGINS)
-	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[dev,viz]' $(foreach p,$(PLUGINS),-e $(dir $(p))) -e 'plugins/catching[sim,drake]'
-	touch $(STAMP)
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --upgrade pip
+
+# What the demo needs, and only that: torch, the core (pin, and the kernels compiled against it: setup.py, a C++17
+# compiler) and the catching plugin with MuJoCo. Each step says what it does; pip's full output: .venv/install.log.
+$(DEMO_STAMP): $(SOURCES) | $(BIN)/python
+	@echo "== [1/2] $(TORCH) (the CPU build)"
+	$(PIP) install --progress-bar on $(TORCH)
+	@echo "== [2/2] bandprec (compiling its kernels: about 2 min) and the catching plugin with MuJoCo"
+	$(PIP) install -v -e . -e 'plugins/catching[sim]' $(SHOWN)
+	touch $@
+
+# The rest for the tests: the reaching plugin, Drake, meshcat and the dev tools (the kernels' build is reused).
+$(STAMP): $(DEMO_STAMP)
+	@echo "== the reaching plugin, Drake, meshcat, pytest, hypothesis and ruff"
+	$(PIP) install -v -e '.[dev,viz]' $(foreach p,$(PLUGINS),-e $(dir $(p))) -e 'plugins/catching[sim,drake]' $(SHOWN)
+	touch $@
 
 install: $(STAMP)
 
@@ -31,8 +51,23 @@ fuzz: $(STAMP)
 	HYPOTHESIS_PROFILE=fuzz $(BIN)/python -m pytest -q $(FUZZ)
 
 # The main job: plan catches for 1000 sample throws with the shipped catching model.
-demo: $(STAMP)
+demo: $(DEMO_STAMP)
 	$(BIN)/python -m bandprec_catching.demo
+
+# Wheels of the core and both plugins (dist/), installed into a fresh environment from them alone (the core's
+# extras pull the plugins), and a smoke test there: the tasks, the compiled kernels in use, a catch, a training.
+SMOKE := .venv-smoke
+wheels: $(STAMP)
+	rm -rf dist
+	$(PIP) wheel --no-deps -w dist . plugins/reaching plugins/catching
+wheels-smoke: wheels
+	rm -rf $(SMOKE) && $(PYTHON) -m venv $(SMOKE)
+	$(SMOKE)/bin/python -m pip install --upgrade pip $(TORCH)
+	$(SMOKE)/bin/python -m pip install --find-links dist 'bandprec[reaching,sim]==0.1.0'
+	cd $(SMOKE) && bin/bandprec --version && bin/bandprec tasks
+	cd $(SMOKE) && bin/bandprec info | tee info.txt && grep -q '^kernels    compiled' info.txt
+	cd $(SMOKE) && bin/bandprec catch --position 4.2 0.3 -0.855 --velocity -3.2 0 5.81
+	cd $(SMOKE) && bin/bandprec train reaching --steps 20 --out run --quiet && test -s run/model.pt
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/layer_speed.py
@@ -81,4 +116,4 @@ results: $(STAMP) $(PREVIOUS)
 	$(BIN)/python benchmarks/catching_timing.py
 
 clean:
-	rm -rf $(VENV) $(CROC) .pytest_cache .hypothesis
+	rm -rf $(VENV) $(CROC) $(SMOKE) dist .pytest_cache .hypothesis

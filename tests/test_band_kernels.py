@@ -109,7 +109,7 @@ def test_trust_region_steps_match_python(seed, bsz, size, u, rank, radius, min_d
 
 def test_kernel_arguments_are_checked():
     """The kernels refuse arrays of the wrong shape or kind with a ValueError naming them (no crash)."""
-    k = kernels.compiled_band()
+    k = kernels.band_kernels()
     ab, x = np.ones((2, 5, 3)), np.ones((2, 5))
     with pytest.raises(ValueError, match="x must have shape"):
         k.matvec(ab, x[:, :4], np.empty((2, 5)), 1)

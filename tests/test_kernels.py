@@ -93,7 +93,7 @@ def _kernel_call(kind: str):
         return lambda: k.rnea_derivatives(q, v, a, np.empty((n, 3, 6, 6)), 1)
     if kind == "band":
         blocks, weights = rng.standard_normal((40, 2000, 6, 3, 6)), rng.uniform(0, 1, (40, 2000, 6))
-        return lambda: kernels.compiled_band().gauss_newton(blocks, weights, -2, np.zeros((40, 1999 * 6, 18)), 1)
+        return lambda: kernels.band_kernels().gauss_newton(blocks, weights, -2, np.zeros((40, 1999 * 6, 18)), 1)
     kin = bandprec.Kinematics(robot)._compiled(torch.zeros(1, 6, dtype=torch.float64))
     return lambda: kin.placement(q, [0, 1, 2], np.empty((n, 3, 3)), np.empty((n, 3, 3, 3)), np.empty((n, 3, 6, 6)), 1)
 

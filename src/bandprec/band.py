@@ -94,12 +94,12 @@ def gauss_newton(stencils: Sequence[Stencil], n: int, *, threads: int | None = N
     """H_b = Σ Σ_t J_tᵀ diag(w_b,t) J_t over the stencils, in band storage ``[B, n·d, S·d]`` (eq. 14).
 
     S is the widest stencil; each stencil is (blocks, weights, first); blocks and weights may be broadcast
-    views. Compiled (:func:`bandprec.kernels.compiled_band`): ``threads`` threads over the batch, rows
+    views. Compiled (:func:`bandprec.kernels.band_kernels`): ``threads`` threads over the batch, rows
     of zero weight skipped (so a non-finite block of weight 0 adds nothing, where the reference gives NaN; the
     layer refuses non-finite knots before). Python reference: torch's batched products on one thread
     (:func:`_one_torch_thread`).
     """
-    compiled = kernels.compiled_band()
+    compiled = kernels.band_kernels()
     if compiled is None:
         with _one_torch_thread():
             return _gauss_newton(stencils, n)
@@ -143,7 +143,7 @@ def gradient(stencils: Sequence[Stencil], n: int, *, threads: int | None = None)
     """g_b = Σ Σ_t J_tᵀ c_b,t over the stencils (c = w·r gives the gradient of ½ Σ w ‖r‖²): ``[B, n, d]``."""
     bsz, d = _check(stencils, "coefficients")
     grad = np.zeros((bsz, n, d))
-    compiled = kernels.compiled_band()
+    compiled = kernels.band_kernels()
     if compiled is not None:
         for blocks, coeff, first in stencils:
             compiled.gradient(blocks, coeff, int(first), grad, kernels.threads(threads))
@@ -173,7 +173,7 @@ def solve(ab: np.ndarray, rhs: np.ndarray, *, damping: float = 0.0, threads: int
             raise ValueError(f"the {name} of batch element {int(np.argmax(bad))} is not finite")
     size = ab.shape[1]
     out = np.empty(rhs.shape)
-    compiled = kernels.compiled_band()
+    compiled = kernels.band_kernels()
     if compiled is not None:  # the same dpbsv (SciPy's LAPACK), threads over the batch
         info = np.zeros(ab.shape[0], dtype=np.int32)
         compiled.solve(ab, rhs, float(damping), out, info, kernels.threads(threads))
@@ -198,7 +198,7 @@ def solve(ab: np.ndarray, rhs: np.ndarray, *, damping: float = 0.0, threads: int
 
 def matvec(ab: np.ndarray, x: np.ndarray, *, threads: int | None = None) -> np.ndarray:
     """H_b x_b for every b: ``ab`` ``[B, N, u+1]`` in band storage, ``x`` ``[B, N]`` (compiled: the same sums)."""
-    compiled = kernels.compiled_band()
+    compiled = kernels.band_kernels()
     if compiled is not None:
         y = np.empty(x.shape)
         compiled.matvec(np.ascontiguousarray(ab), np.ascontiguousarray(x), y, kernels.threads(threads))

@@ -44,7 +44,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
     tasks = available_tasks()
     if not tasks:
-        print("no tasks installed (install e.g. plugins/reaching)")
+        print("no tasks installed (the task plugins are the distributions bandprec-reaching and bandprec-catching: "
+              "pip install ./plugins/reaching ./plugins/catching from a clone; README, 'Install')")
         return 0
     width = max(len(n) for n in tasks)
     for name, description in tasks.items():
@@ -53,6 +54,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from . import kernels
     from .config import TrainConfig, load_config, resolve_config
     from .distributed import process_group, rank_environment
     from .launch import launch, launched
@@ -60,6 +62,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .train import train
 
     env = rank_environment()
+    if kernels.mode() == "auto" and not kernels.available() and (env is None or env["RANK"] == 0):
+        print(f"bandprec: warning: {kernels.why_unavailable()}", file=sys.stderr)  # no silent fallback
     if args.nproc is not None and args.nproc < 1:
         raise CommandError(f"--nproc must be a positive number of processes, got {args.nproc}")
     if args.nproc is not None and env is not None and not launched():
@@ -70,7 +74,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if "task" in data and data["task"] != args.task:
         raise CommandError(f"the config file names task {data['task']!r}, the command {args.task!r}")
     data["task"] = args.task
-    for key in ("steps", "seed", "workers", "lr", "lr_decay", "lr_decay_every"):
+    for key in ("steps", "batch_size", "seed", "workers", "lr", "lr_decay", "lr_decay_every"):
         if getattr(args, key) is not None:
             data[key] = getattr(args, key)
     if args.no_precondition:
@@ -78,6 +82,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.resume and RunDir(run_dir).config.is_file() and config_file is None:
         saved, _changes = read_run_config(run_dir)  # the run's config; the flags change it (checked by train)
         data = {**saved, **{k: v for k, v in data.items() if k != "task"}}
+    if args.option:  # -o KEY=VALUE: typed and checked against the task's options (recorded in config.json)
+        from .cli_options import task_options
+
+        data["task_options"] = task_options(args.task, args.option, data.get("task_options", {}))
     config: TrainConfig = resolve_config(data)
     if args.nproc is not None and args.nproc > 1 and not launched():  # checked here, then run by every rank
         if args.nproc > config.batch_size:
@@ -129,41 +137,60 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _default_steps() -> str:
-    """The installed tasks' default run lengths, for ``train --help``."""
+def _task_defaults(key: str) -> str:
+    """The installed tasks' defaults of the TrainConfig field ``key`` (their ``default_train``), for ``train --help``."""
     from . import tasks
     from .config import TrainConfig
 
     tasks.available_tasks()
-    fallback = TrainConfig.__dataclass_fields__["steps"].default
-    lengths = [f"{n} {getattr(f, 'default_train', {}).get('steps', fallback)}" for n, f in sorted(tasks._registry.items())]
-    return ", ".join(lengths) if lengths else f"{fallback}"
+    fallback = TrainConfig.__dataclass_fields__[key].default
+    values = [f"{n} {getattr(f, 'default_train', {}).get(key, fallback):g}" for n, f in sorted(tasks._registry.items())]
+    return f"the task's: {', '.join(values)}" if values else f"{fallback:g}"
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .cli_options import number as _number
     from .tasks import plugin_failed
 
     parser = argparse.ArgumentParser(
         prog="bandprec", description="Learn robot trajectories from the model-based trajectory loss."
     )
     parser.add_argument("--traceback", action="store_true", help="show the full traceback of an error")
+    parser.add_argument("--version", action=_Version, nargs=0, help="print the versions and the kernel path in use, and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
     p = sub.add_parser("tasks", help="list the installed tasks", description="List the installed tasks.")
     p.set_defaults(func=_cmd_tasks)
 
+    p = sub.add_parser(
+        "info", help="versions, the kernel path in use and why, threads, installed tasks and engines",
+        description="Print what this installation runs with: versions, the kernel path (compiled or Python) and why, "
+        "the threads, the installed tasks and the optional engines (MuJoCo, Drake, meshcat).",
+    )
+    p.set_defaults(func=_cmd_info)
+
     p = sub.add_parser("train", help="train a task", description="Train a task; writes a run directory.")
     p.add_argument("task", help="task name (see: bandprec tasks)")
-    p.add_argument("--steps", type=int, help=f"number of optimizer steps (default: the task's; {_default_steps()})")
+    p.add_argument("--steps", type=_number(int, 0), help=f"number of optimizer steps (default: {_task_defaults('steps')})")
+    p.add_argument("--batch-size", type=_number(int, 0, strict=True), metavar="B",
+                   help=f"samples per step (default: {_task_defaults('batch_size')})")
+    p.add_argument("-o", "--option", action="append", metavar="KEY=VALUE",
+                   help="set a task option (repeatable; KEY.SUB=VALUE inside a mapping option), typed and checked "
+                   "against the task's options and recorded in config.json; VALUE is JSON where not a plain string, "
+                   "e.g. -o knots=100 -o weights.position=500 -o shoulder_lift_range=[-3,0.3]")
     p.add_argument("--config", help="JSON or TOML file with TrainConfig fields")
     p.add_argument("--out", help="run directory (default: runs/TASK)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    p.add_argument("--seed", type=int, help="random seed")
-    p.add_argument("--lr", type=float, help="learning rate (may change on --resume; the change is logged in config.json)")
-    p.add_argument("--lr-decay", type=float, help="step schedule: the factor per --lr-decay-every steps (may change on resume)")
-    p.add_argument("--lr-decay-every", type=int, help="step schedule: steps between decays (may change on resume)")
-    p.add_argument("--workers", type=int, help="helper processes for the dynamics backward (default: 1 on ≥ 2 cores)")
+    p.add_argument("--seed", type=int, help=f"random seed (default: {_task_defaults('seed')})")
+    p.add_argument("--lr", type=_number(float, 0, strict=True), help=f"learning rate (default: {_task_defaults('lr')}; "
+                   "may change on --resume; the change is logged in config.json)")
+    p.add_argument("--lr-decay", type=float, help="step schedule: the factor per --lr-decay-every steps "
+                   f"(default: {_task_defaults('lr_decay')}; may change on resume)")
+    p.add_argument("--lr-decay-every", type=_number(int, 0, strict=True), help="step schedule: steps between decays "
+                   f"(default: {_task_defaults('lr_decay_every')}; may change on resume)")
+    p.add_argument("--workers", type=_number(int, 0), help="helper processes for the dynamics backward (default: 0 where "
+                   "the compiled kernels are built, their threads use the cores; else 1 on ≥ 2 cores; see bandprec info)")
     p.add_argument("--nproc", type=int, metavar="N",
                    help="data-parallel ranks on this machine, each computing a slice of the batch (torch's elastic "
                    "launcher, gloo; replaces --workers; several machines: torchrun, docs/training.md)")
@@ -220,10 +247,32 @@ def _cmd_show(args: argparse.Namespace) -> int:
     run_dir = _path(args.run_dir, "the run directory")
     html = _path(args.html, "--html")
     options = {"urdf": _path(args.urdf, "--urdf")} if args.urdf else {}
-    replay = replay_run(run_dir, html, count=args.count, **options)
+    try:
+        replay = replay_run(run_dir, html, count=args.count, **options)
+    except ValueError as exc:  # the viewer's API words ("pass urdf=") in the command's
+        if "pass urdf=" not in str(exc):
+            raise
+        raise CommandError(str(exc).replace("pass urdf=", "give it with --urdf FILE")) from None
     print(f"written {replay.path}: {replay.knots} robot poses, {replay.duration:.2f} s ({replay.size / 1e6:.1f} MB; "
           "open it in a browser)")
     return 0
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from .info import report
+
+    print(report())
+    return 0
+
+
+class _Version(argparse.Action):
+    """``--version``: bandprec's version, torch's, pinocchio's and the kernel path, computed only when asked."""
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: object, **kwargs: object) -> None:
+        from .info import version_line
+
+        print(version_line())
+        parser.exit()
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:

@@ -18,7 +18,13 @@ few random states when it is made (:func:`kernel`).
 
 from __future__ import annotations
 
+import contextlib
+import importlib
+import importlib.metadata
+import importlib.util
 import os
+import re
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,23 +33,60 @@ import pinocchio as pin  # loads libpinocchio_default, which the extension links
 from .robot import Robot
 
 __all__ = [
-    "CHECK_TOLERANCE", "JOINT_TYPES", "KernelError", "available", "compiled_band", "default_threads", "disagreement",
-    "kernel", "mode", "threads", "use_compiled", "why_unavailable",
+    "CHECK_TOLERANCE", "COST", "JOINT_TYPES", "KernelError", "available", "compiled_band", "default_threads", "disagreement",
+    "band_kernels", "kernel", "mode", "path", "threads", "use_compiled", "why_unavailable",
 ]
 
-try:
-    from . import _kernels
-except ImportError as exc:  # not built (no compiler at install time), or built against another Pinocchio
-    _kernels = None
-    _IMPORT_ERROR: str | None = f"bandprec._kernels could not be imported ({exc})"
-else:
-    _IMPORT_ERROR = None
-    if pin.__version__ != _kernels.PINOCCHIO_VERSION:
-        _IMPORT_ERROR = (
-            f"bandprec._kernels was built against Pinocchio {_kernels.PINOCCHIO_VERSION} but pinocchio "
-            f"{pin.__version__} is installed; reinstall bandprec (pip install -e .) to rebuild it"
-        )
-        _kernels = None
+#: What the Python path costs where the kernels are missing (docs/benchmarks.md: a catching training step
+#: 87.9 ms against 48.7 ms compiled, a layer forward + backward 50.8 ms against 24.7 ms, on 2 cores).
+COST = "the Python reference path runs instead, about 2 x slower per training step (docs/benchmarks.md)"
+#: The file a build that could not compile the kernels leaves beside them, with the reason (setup.py).
+NOT_BUILT_FILE = "_kernels_not_built.txt"
+
+
+def _not_built_reason() -> str:
+    """Why the build left the kernels out, as the build recorded it (setup.py), or the usual cause."""
+    note = Path(__file__).with_name(NOT_BUILT_FILE)
+    with contextlib.suppress(OSError, UnicodeDecodeError):
+        text = note.read_text().strip()
+        if text:
+            return text.splitlines()[0]
+    return "no record of the build: installed without a C++17 compiler, or from a copy of the sources"
+
+
+def _built_against() -> str | None:
+    """The pin version bandprec's installed metadata requires: the one its kernels were built against (setup.py)."""
+    with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+        for requirement in importlib.metadata.requires("bandprec") or []:
+            found = re.fullmatch(r"pin\s*==\s*([\w.]+)", requirement.split(";")[0].strip())
+            if found:
+                return found.group(1)
+    return None
+
+
+def _load() -> tuple[Any, str | None]:
+    """The extension module and None, or None and the real reason it cannot be used."""
+    if importlib.util.find_spec(f"{__package__}._kernels") is None:
+        return None, f"bandprec._kernels is not built ({_not_built_reason()}); {COST}"
+    try:
+        module = importlib.import_module(f"{__package__}._kernels")
+    except ImportError as exc:
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if "pinocchio" in text.lower() or "undefined symbol" in text:
+            built = _built_against()
+            against = f"Pinocchio {built}" if built else "another libpinocchio"
+            return None, (f"bandprec._kernels does not load with the installed pinocchio {pin.__version__}: it was built "
+                          f"against {against} (an ABI mismatch: {text}); reinstall bandprec to rebuild it; {COST}")
+        return None, f"bandprec._kernels is built but cannot be loaded ({text}); {COST}"
+    built = str(getattr(module, "PINOCCHIO_VERSION", "unknown"))
+    if built != pin.__version__:
+        return None, (f"bandprec._kernels was built against Pinocchio {built} but pinocchio {pin.__version__} is "
+                      f"installed (an ABI mismatch); reinstall bandprec to rebuild it against the installed pin "
+                      f"(pip install --force-reinstall --no-deps ., or pip install pin=={built}); {COST}")
+    return module, None
+
+
+_kernels, _IMPORT_ERROR = _load()
 
 #: Pinocchio joint short names → the kernel's joint type codes (enum JointType in csrc/common.hpp).
 JOINT_TYPES: dict[str, int] = {
@@ -183,7 +226,7 @@ def kernel(robot: Robot) -> object | None:
     return cached
 
 
-def compiled_band() -> Any | None:
+def band_kernels() -> Any | None:
     """The compiled band kernels (assembly, solves, trust-region steps of :mod:`bandprec.band` and
     :mod:`bandprec.trust_region`), or None on the Python path (``BANDPREC_KERNELS=python``, or not built;
     with ``BANDPREC_KERNELS=compiled`` a missing extension raises :class:`KernelError`)."""
@@ -195,6 +238,26 @@ def compiled_band() -> Any | None:
     return _kernels
 
 
-def use_compiled(robot: Robot) -> bool:
-    """Whether :mod:`bandprec.dynamics` takes the compiled path for ``robot`` now."""
+def compiled_band() -> bool:
+    """Whether the band assembly, solves and trust-region steps take the compiled path now (:func:`band_kernels`)."""
+    return band_kernels() is not None
+
+
+def use_compiled(robot: Robot | None = None) -> bool:
+    """Whether the compiled path is taken now: for ``robot``'s dynamics (its kernel made and checked, see
+    :func:`kernel`), or, without a robot, whether the compiled kernels are in use at all (built, importable,
+    matching the installed Pinocchio, and not turned off by ``BANDPREC_KERNELS=python``)."""
+    if robot is None:
+        return mode() != "python" and available()
     return kernel(robot) is not None
+
+
+def path() -> tuple[str, str]:
+    """The kernel path in use, ``"compiled"`` or ``"python"``, and why, in words (``bandprec info``)."""
+    wanted = mode()
+    if wanted == "python":
+        return "python", "BANDPREC_KERNELS=python asks for the Python reference path"
+    if _kernels is None:
+        return "python", str(_IMPORT_ERROR)
+    origin = getattr(_kernels, "__file__", "bandprec._kernels")
+    return "compiled", f"{origin}, built against Pinocchio {_kernels.PINOCCHIO_VERSION} (BANDPREC_KERNELS={wanted})"

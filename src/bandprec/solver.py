@@ -36,7 +36,19 @@ PAPER_WEIGHTS = {"torque": 1.0, "torque_limit": 1.0, "velocity_limit": 5.0}
 
 @dataclass
 class Solution:
-    """What :func:`solve` returns, per sample."""
+    """What :func:`solve` returns: the optimized trajectories and how the optimization went, per sample b.
+
+    Attributes:
+        q: ``[B, T, D]`` float64, the optimized free knots q_1..q_T (the start stays as given).
+        loss: ``[B]``, the final f_b = Σ_k w_k L_k + task_loss (module docstring) at ``q``.
+        initial_loss: ``[B]``, f_b at the initial guess; ``initial_loss - loss`` is what the solve gained.
+        iterations: ``[B]`` int, the accepted trust-region steps of each sample (rejected ones not counted).
+        converged: ``[B]`` bool, True where an accepted step lowered f_b by less than ``tolerance`` relative to
+            it, or where the trust radius shrank to nothing; False where ``max_iterations`` ran out first.
+        seconds: the wall time of the whole solve (all samples together), in seconds.
+        history: f (``[B]``) at the initial guess and after every iteration (``history[0]`` is ``initial_loss``,
+            ``history[-1]`` is ``loss``); a rejected step repeats the previous value.
+    """
 
     q: np.ndarray  #: [B, T, D] the optimized free knots
     loss: np.ndarray  #: [B] the final f_b

@@ -80,7 +80,7 @@ def trust_region_steps(
     ``ab`` ``[B, N, u+1]`` is H in band storage (:mod:`bandprec.band`), ``rhs`` ``[B, N]``,
     ``radius`` a positive number or ``[B]``, ``low_rank`` per sample ``None`` or U_b ``[N, r]``.
     λ_b = ``min_damping`` where that step lies inside the region; otherwise λ_b > ``min_damping``
-    with (1 − ``tolerance``)·radius_b ≤ ‖s_b‖ ≤ radius_b. Compiled (:func:`bandprec.kernels.compiled_band`):
+    with (1 − ``tolerance``)·radius_b ≤ ‖s_b‖ ≤ radius_b. Compiled (:func:`bandprec.kernels.band_kernels`):
     the same iteration in C++, ``threads`` threads over the batch; the Python reference is :func:`_step`.
     """
     if ab.ndim != 3 or rhs.shape != ab.shape[:2]:
@@ -99,7 +99,7 @@ def trust_region_steps(
             raise ValueError(f"the {name} of batch element {int(np.argmax(bad))} is not finite")
     low_rank = low_rank if low_rank is not None else [None] * bsz
     steps, damping, curvature = np.empty(rhs.shape), np.empty(bsz), np.empty(bsz)
-    compiled = kernels.compiled_band()
+    compiled = kernels.band_kernels()
     if compiled is not None:
         compiled.trust_region_steps(
             ab, rhs, np.ascontiguousarray(radius), float(min_damping), float(tolerance), int(max_iterations),
