@@ -114,6 +114,7 @@ class BuildKernels(build_ext):
         _say(f"compiling the kernels against Pinocchio {PINOCCHIO} ({len(ext.sources)} C++ files, {jobs} at a time; "
              "about 2 min of compiler time)")
         start = time.monotonic()
+        target.unlink(missing_ok=True)  # never an older build's (built perhaps against another Pinocchio): the cache above
         serial = self.compiler.compile
         self.compiler.compile = _parallel(self.compiler, serial, jobs)
         try:
@@ -171,6 +172,12 @@ def _parallel(compiler, serial, jobs: int):  # distutils' compiler objects are u
     return compile
 
 
+def _heaviest_first(source: str) -> tuple[int, str]:
+    order = ("kinematics", "dynamics", "band")
+    stem = Path(source).stem
+    return (order.index(stem) if stem in order else len(order), stem)
+
+
 def _extension() -> Extension:
     import pybind11
 
@@ -179,7 +186,8 @@ def _extension() -> Extension:
     lib = pinocchio / "lib"
     return Extension(
         "bandprec._kernels",
-        sources=sorted(str(p.relative_to(HERE)) for p in (HERE / "src/bandprec/csrc").glob("*.cpp")),
+        # the slowest first, so that the parallel compile ends soonest (measured: kinematics, dynamics, band, module)
+        sources=sorted((str(p.relative_to(HERE)) for p in (HERE / "src/bandprec/csrc").glob("*.cpp")), key=_heaviest_first),
         depends=sorted(str(p.relative_to(HERE)) for p in (HERE / "src/bandprec/csrc").glob("*.hpp")),
         include_dirs=[pybind11.get_include(), str(pinocchio / "include"), str(eigen / "include" / "eigen3")],
         library_dirs=[str(lib)],

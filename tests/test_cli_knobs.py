@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bandprec import cli
-from bandprec.cli_options import number, parse_value, task_options
+from bandprec.cli_options import parse_value, task_options
 from bandprec.config import TrainConfig
 from bandprec.errors import CommandError, ConfigError
 from bandprec.tasks import Option
@@ -72,12 +72,14 @@ def test_a_mapping_option_takes_one_entry():
         task_options("catching", ["weights.position=-1"], {})
 
 
-@pytest.mark.parametrize("flag,value", [("--batch-size", "0"), ("--lr", "-1"), ("--lr", "nan"), ("--steps", "-3")])
-def test_bad_numbers_are_refused_in_the_flags_words(flag, value, capsys):
-    with pytest.raises(SystemExit) as stop:
-        cli.main(["train", "reaching", flag, value])
-    assert stop.value.code == 2
-    assert f"argument {flag}: must be a " in capsys.readouterr().err
+@pytest.mark.parametrize("flag,value,words", [("--batch-size", "0", "a positive integer"), ("--lr", "-1", "a positive number"),
+                                              ("--lr", "nan", "a positive number"), ("--steps", "-3", "a non-negative integer"),
+                                              ("--workers", "-1", "a non-negative integer")])
+def test_bad_numbers_are_refused_in_the_flags_words(flag, value, words, tmp_path, capsys):
+    assert cli.main(["train", "reaching", "--out", str(tmp_path / "r"), flag, value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"bandprec: error: {flag} must be {words}, got {float(value) if flag == '--lr' else int(value)!r}"] \
+        or (value == "nan" and len(err) == 1 and err[0].startswith(f"bandprec: error: {flag} must be {words}, got nan"))
 
 
 @settings(max_examples=30, deadline=None)
@@ -87,17 +89,6 @@ def test_values_keep_their_type(n, x, text):
     assert parse_value(repr(x), Option(float)) == x
     assert parse_value(text, Option(str)) == text  # a string option takes the text as it is, digits included
     assert parse_value(json.dumps([n, x]), Option(list)) == [n, x]
-
-
-@settings(max_examples=30, deadline=None)
-@given(st.floats(allow_nan=False, allow_infinity=False))
-def test_number_types_follow_their_bounds(x):
-    positive = number(float, 0, strict=True)
-    if x > 0:
-        assert positive(repr(x)) == x
-    else:
-        with pytest.raises(Exception, match="must be a positive number"):
-            positive(repr(x))
 
 
 def test_workers_help_tells_the_recorded_default(capsys):

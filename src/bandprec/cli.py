@@ -55,6 +55,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from . import kernels
+    from .cli_options import check_flags
     from .config import TrainConfig, load_config, resolve_config
     from .distributed import process_group, rank_environment
     from .launch import launch, launched
@@ -64,6 +65,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     env = rank_environment()
     if kernels.mode() == "auto" and not kernels.available() and (env is None or env["RANK"] == 0):
         print(f"bandprec: warning: {kernels.why_unavailable()}", file=sys.stderr)  # no silent fallback
+    check_flags(args)
     if args.nproc is not None and args.nproc < 1:
         raise CommandError(f"--nproc must be a positive number of processes, got {args.nproc}")
     if args.nproc is not None and env is not None and not launched():
@@ -149,7 +151,6 @@ def _task_defaults(key: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .cli_options import number as _number
     from .tasks import plugin_failed
 
     parser = argparse.ArgumentParser(
@@ -172,8 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train a task", description="Train a task; writes a run directory.")
     p.add_argument("task", help="task name (see: bandprec tasks)")
-    p.add_argument("--steps", type=_number(int, 0), help=f"number of optimizer steps (default: {_task_defaults('steps')})")
-    p.add_argument("--batch-size", type=_number(int, 0, strict=True), metavar="B",
+    p.add_argument("--steps", type=int, help=f"number of optimizer steps (default: {_task_defaults('steps')})")
+    p.add_argument("--batch-size", type=int, metavar="B",
                    help=f"samples per step (default: {_task_defaults('batch_size')})")
     p.add_argument("-o", "--option", action="append", metavar="KEY=VALUE",
                    help="set a task option (repeatable; KEY.SUB=VALUE inside a mapping option), typed and checked "
@@ -183,13 +184,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default: runs/TASK)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--seed", type=int, help=f"random seed (default: {_task_defaults('seed')})")
-    p.add_argument("--lr", type=_number(float, 0, strict=True), help=f"learning rate (default: {_task_defaults('lr')}; "
+    p.add_argument("--lr", type=float, help=f"learning rate (default: {_task_defaults('lr')}; "
                    "may change on --resume; the change is logged in config.json)")
     p.add_argument("--lr-decay", type=float, help="step schedule: the factor per --lr-decay-every steps "
                    f"(default: {_task_defaults('lr_decay')}; may change on resume)")
-    p.add_argument("--lr-decay-every", type=_number(int, 0, strict=True), help="step schedule: steps between decays "
+    p.add_argument("--lr-decay-every", type=int, help="step schedule: steps between decays "
                    f"(default: {_task_defaults('lr_decay_every')}; may change on resume)")
-    p.add_argument("--workers", type=_number(int, 0), help="helper processes for the dynamics backward (default: 0 where "
+    p.add_argument("--workers", type=int, help="helper processes for the dynamics backward (default: 0 where "
                    "the compiled kernels are built, their threads use the cores; else 1 on ≥ 2 cores; see bandprec info)")
     p.add_argument("--nproc", type=int, metavar="N",
                    help="data-parallel ranks on this machine, each computing a slice of the batch (torch's elastic "

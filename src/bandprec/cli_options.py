@@ -1,4 +1,4 @@
-"""Values typed at the command line: ``bandprec train -o KEY=VALUE`` task options and the numeric flags' types.
+"""Values typed at the command line: ``bandprec train -o KEY=VALUE`` task options, and the numeric flags' ranges.
 
 A task option's text is read as the option's declared type (:class:`bandprec.tasks.Option`): a string option
 takes the text as it is, a boolean ``true``/``false`` (or yes/no, on/off), anything else JSON (``100``,
@@ -12,32 +12,34 @@ import argparse
 import copy
 import json
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from .errors import CommandError, ConfigError
 from .tasks import Option
 
-__all__ = ["number", "parse_value", "task_options"]
+__all__ = ["FLAG_BOUNDS", "check_flags", "parse_value", "task_options"]
 
 _TRUE, _FALSE = ("true", "yes", "on"), ("false", "no", "off")
 
 
-def number(kind: type, low: float, strict: bool = False) -> Callable[[str], int | float]:
-    """An argparse type: a finite ``kind`` (int or float) ≥ ``low`` (> ``low`` if ``strict``), refused in the flag's words."""
-    sign = "a positive" if strict and low == 0 else "a non-negative" if low == 0 else f"{'>' if strict else '≥'} {low:g}:"
-    words = f"{sign} {'integer' if kind is int else 'number'}"
+#: The numeric flags of ``bandprec train`` checked before the run: attribute → (flag, the smallest value, strict).
+FLAG_BOUNDS: dict[str, tuple[str, float, bool]] = {
+    "steps": ("--steps", 0, False), "batch_size": ("--batch-size", 0, True), "lr": ("--lr", 0, True),
+    "lr_decay_every": ("--lr-decay-every", 0, True), "workers": ("--workers", 0, False),
+}
 
-    def parse(text: str) -> int | float:
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be {words}, got {text!r}") from None
+
+def check_flags(args: argparse.Namespace) -> None:
+    """Refuse a numeric flag out of its range (:data:`FLAG_BOUNDS`), in the flag's words (:class:`CommandError`)."""
+    for key, (flag, low, strict) in FLAG_BOUNDS.items():
+        value = getattr(args, key, None)
+        if value is None:
+            continue
+        kind = "integer" if isinstance(value, int) else "number"
         if not math.isfinite(value) or not (value > low if strict else value >= low):
-            raise argparse.ArgumentTypeError(f"must be {words}, got {text!r}")
-        return value
-
-    return parse
+            words = "a positive" if strict else "a non-negative"
+            raise CommandError(f"{flag} must be {words} {kind}, got {value!r}")
 
 
 def _kinds(spec: Option | None) -> tuple[type, ...]:
