@@ -24,18 +24,21 @@ $(BIN)/python:
 	$(PIP) install --upgrade pip
 
 # What the demo needs, and only that: torch, the core (pin, and the kernels compiled against it: setup.py, a C++17
-# compiler) and the catching plugin with MuJoCo. Each step says what it does; pip's full output: .venv/install.log.
+# compiler) and the catching plugin with MuJoCo. The build's requirements go into .venv with pin (no isolated build
+# environment installing libpinocchio a second time). Each step says what it does; pip's full output: .venv/install.log.
+BUILD_REQUIRES := 'pin>=4.0,<5' pybind11 'setuptools>=68' wheel 'cmeel-eigen>=3.4'
 $(DEMO_STAMP): $(SOURCES) | $(BIN)/python
-	@echo "== [1/2] $(TORCH) (the CPU build)"
-	$(PIP) install --progress-bar on $(TORCH)
+	@echo "== [1/2] $(TORCH) (the CPU build), pin and the kernels' build requirements"
+	$(PIP) install --progress-bar on $(TORCH) $(BUILD_REQUIRES)
 	@echo "== [2/2] bandprec (compiling its kernels: about 2 min) and the catching plugin with MuJoCo"
-	$(PIP) install -v -e . -e 'plugins/catching[sim]' $(SHOWN)
+	$(PIP) install -v --no-build-isolation -e . -e 'plugins/catching[sim]' $(SHOWN)
 	touch $@
 
 # The rest for the tests: the reaching plugin, Drake, meshcat and the dev tools (the kernels' build is reused).
 $(STAMP): $(DEMO_STAMP)
 	@echo "== the reaching plugin, Drake, meshcat, pytest, hypothesis and ruff"
-	$(PIP) install -v -e '.[dev,viz]' $(foreach p,$(PLUGINS),-e $(dir $(p))) -e 'plugins/catching[sim,drake]' $(SHOWN)
+	$(PIP) install -v --no-build-isolation -e '.[dev,viz]' $(foreach p,$(PLUGINS),-e $(dir $(p))) \
+		-e 'plugins/catching[sim,drake]' $(SHOWN)
 	touch $@
 
 install: $(STAMP)
