@@ -26,12 +26,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from bandprec._native.memory import keep_freed_memory
-from bandprec.errors import BandprecError, CommandError, ConfigError, cut_message
+from bandprec.cli_report import COMMANDS_GROUP, one_line_warning, rank_exit, report
+from bandprec.errors import CommandError
 
 __all__ = ["CommandError", "main"]
 
-COMMANDS_GROUP = "bandprec.commands"
-TASKS_GROUP = "bandprec.tasks"
 
 
 def _path(value: str | None, what: str) -> Path | None:
@@ -48,7 +47,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
     tasks = available_tasks()
     if not tasks:
-        print("no tasks installed (install e.g. plugins/reaching)")
+        print("no tasks installed (the task plugins are the distributions bandprec-reaching and bandprec-catching: "
+              "pip install ./plugins/reaching ./plugins/catching from a clone; README, 'Install')")
         return 0
     width = max(len(n) for n in tasks)
     for name, description in tasks.items():
@@ -57,6 +57,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from bandprec._native import kernels
+    from bandprec.cli_options import check_flags
     from bandprec.training.config import TrainConfig, load_config, resolve_config
     from bandprec.training.distributed import process_group, rank_environment
     from bandprec.training.launch import launch, launched
@@ -64,6 +66,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from bandprec.training.train import train
 
     env = rank_environment()
+    if kernels.mode() == "auto" and not kernels.available() and (env is None or env["RANK"] == 0):
+        print(f"bandprec: warning: {kernels.why_unavailable()}", file=sys.stderr)  # no silent fallback
+    check_flags(args)
     if args.nproc is not None and args.nproc < 1:
         raise CommandError(f"--nproc must be a positive number of processes, got {args.nproc}")
     if args.nproc is not None and env is not None and not launched():
@@ -78,7 +83,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if "task" in data and data["task"] != args.task:
         raise CommandError(f"the config file names task {data['task']!r}, the command {args.task!r}")
     data["task"] = args.task
-    for key in ("steps", "seed", "workers", "lr", "lr_decay", "lr_decay_every"):
+    for key in ("steps", "batch_size", "seed", "workers", "lr", "lr_decay", "lr_decay_every"):
         if getattr(args, key) is not None:
             data[key] = getattr(args, key)
     if args.no_precondition:
@@ -89,6 +94,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise CommandError(f"{run_dir} holds a run of task {str(saved.get('task'))[:80]!r}, not {args.task!r}: "
                                f"resume it as that task, or train {args.task!r} into another --out")
         data = {**saved, **{k: v for k, v in data.items() if k != "task"}}
+    if args.option:  # -o KEY=VALUE: typed and checked against the task's options (recorded in config.json)
+        from bandprec.cli_options import task_options
+
+        data["task_options"] = task_options(args.task, args.option, data.get("task_options", {}))
     config: TrainConfig = resolve_config(data)
     if args.nproc is not None and args.nproc > 1 and not launched():  # checked here, then run by every rank
         if args.nproc > config.batch_size:
@@ -144,15 +153,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _default_steps() -> str:
-    """The installed tasks' default run lengths, for ``train --help``."""
+def _task_defaults(key: str) -> str:
+    """The installed tasks' defaults of the TrainConfig field ``key`` (their ``default_train``), for ``train --help``."""
     from bandprec.tasks import registry
     from bandprec.training.config import TrainConfig
 
     registry.available_tasks()
-    fallback = TrainConfig.__dataclass_fields__["steps"].default
-    lengths = [f"{n} {getattr(f, 'default_train', {}).get('steps', fallback)}" for n, f in sorted(registry._registry.items())]
-    return ", ".join(lengths) if lengths else f"{fallback}"
+    fallback = TrainConfig.__dataclass_fields__[key].default
+    values = [f"{n} {getattr(f, 'default_train', {}).get(key, fallback):g}" for n, f in sorted(registry._registry.items())]
+    return f"the task's: {', '.join(values)}" if values else f"{fallback:g}"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -171,23 +180,41 @@ def build_parser() -> argparse.ArgumentParser:
         prog="bandprec", description="Learn robot trajectories from the model-based trajectory loss."
     )
     parser.add_argument("--traceback", action="store_true", help="show the full traceback of an error")
+    parser.add_argument("--version", action=_Version, nargs=0, help="print the versions and the kernel path in use, and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
     p = sub.add_parser("tasks", help="list the installed tasks", description="List the installed tasks.")
     p.set_defaults(func=_cmd_tasks)
 
+    p = sub.add_parser(
+        "info", help="versions, the kernel path in use and why, threads, installed tasks and engines",
+        description="Print what this installation runs with: versions, the kernel path (compiled or Python) and why, "
+        "the threads, the installed tasks and the optional engines (MuJoCo, Drake, meshcat).",
+    )
+    p.set_defaults(func=_cmd_info)
+
     p = sub.add_parser("train", help="train a task", description="Train a task; writes a run directory.")
     p.add_argument("task", help="task name (see: bandprec tasks)")
-    p.add_argument("--steps", type=int, help=f"number of optimizer steps (default: the task's; {_default_steps()})")
+    p.add_argument("--steps", type=int, help=f"number of optimizer steps (default: {_task_defaults('steps')})")
+    p.add_argument("--batch-size", type=int, metavar="B",
+                   help=f"samples per step (default: {_task_defaults('batch_size')})")
+    p.add_argument("-o", "--option", action="append", metavar="KEY=VALUE",
+                   help="set a task option (repeatable; KEY.SUB=VALUE inside a mapping option), typed and checked "
+                   "against the task's options and recorded in config.json; VALUE is JSON where not a plain string, "
+                   "e.g. -o knots=100 -o weights.position=500 -o shoulder_lift_range=[-3,0.3]")
     p.add_argument("--config", help="JSON or TOML file with TrainConfig fields")
     p.add_argument("--out", help="run directory (default: runs/TASK)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    p.add_argument("--seed", type=int, help="random seed")
-    p.add_argument("--lr", type=float, help="learning rate (may change on --resume; the change is logged in config.json)")
-    p.add_argument("--lr-decay", type=float, help="step schedule: the factor per --lr-decay-every steps (may change on resume)")
-    p.add_argument("--lr-decay-every", type=int, help="step schedule: steps between decays (may change on resume)")
-    p.add_argument("--workers", type=int, help="helper processes for the dynamics backward (default: 1 on ≥ 2 cores)")
+    p.add_argument("--seed", type=int, help=f"random seed (default: {_task_defaults('seed')})")
+    p.add_argument("--lr", type=float, help=f"learning rate (default: {_task_defaults('lr')}; "
+                   "may change on --resume; the change is logged in config.json)")
+    p.add_argument("--lr-decay", type=float, help="step schedule: the factor per --lr-decay-every steps "
+                   f"(default: {_task_defaults('lr_decay')}; may change on resume)")
+    p.add_argument("--lr-decay-every", type=int, help="step schedule: steps between decays "
+                   f"(default: {_task_defaults('lr_decay_every')}; may change on resume)")
+    p.add_argument("--workers", type=int, help="helper processes for the dynamics backward (default: 0 where "
+                   "the compiled kernels are built, their threads use the cores; else 1 on ≥ 2 cores; see bandprec info)")
     p.add_argument("--nproc", type=int, metavar="N",
                    help="data-parallel ranks on this machine, each computing a slice of the batch (torch's elastic "
                    "launcher, gloo; replaces --workers; several machines: torchrun, docs/training.md)")
@@ -244,10 +271,32 @@ def _cmd_show(args: argparse.Namespace) -> int:
     run_dir = _path(args.run_dir, "the run directory")
     html = _path(args.html, "--html")
     options = {"urdf": _path(args.urdf, "--urdf")} if args.urdf else {}
-    replay = replay_run(run_dir, html, count=args.count, **options)
+    try:
+        replay = replay_run(run_dir, html, count=args.count, **options)
+    except ValueError as exc:  # the viewer's API words ("pass urdf=") in the command's
+        if "pass urdf=" not in str(exc):
+            raise
+        raise CommandError(str(exc).replace("pass urdf=", "give it with --urdf FILE")) from None
     print(f"written {replay.path}: {replay.knots} robot poses, {replay.duration:.2f} s ({replay.size / 1e6:.1f} MB; "
           "open it in a browser)")
     return 0
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from bandprec.info import report
+
+    print(report())
+    return 0
+
+
+class _Version(argparse.Action):
+    """``--version``: bandprec's version, torch's, pinocchio's and the kernel path, computed only when asked."""
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: object, **kwargs: object) -> None:
+        from bandprec.info import version_line
+
+        print(version_line())
+        parser.exit()
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
@@ -257,43 +306,6 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     _path(args.out, "--out")
     print(f"written {plot_run(args.run_dir, args.out)}")
     return 0
-
-
-def _one_line_warning(message: Warning | str, category: type[Warning], *args: object, **kwargs: object) -> str:
-    return f"bandprec: warning: {message}\n"
-
-
-def _own_packages() -> set[str]:
-    """The top-level packages whose code is bandprec's or a plugin's (installed or registered)."""
-    from bandprec.tasks import registry
-
-    own = {"bandprec", "__main__"}
-    for group in (TASKS_GROUP, COMMANDS_GROUP):
-        for ep in importlib.metadata.entry_points(group=group):
-            own.add(ep.value.split(":", 1)[0].split(".", 1)[0])
-    for factory in registry._registry.values():
-        module = getattr(factory, "__module__", None)
-        if isinstance(module, str):
-            own.add(module.split(".", 1)[0])
-    return own
-
-
-def _raised_in_own_code(exc: BaseException) -> bool:
-    """Whether the last frame of ``exc``'s traceback lies in bandprec's or a plugin's code."""
-    tb = exc.__traceback__
-    if tb is None:
-        return True
-    while tb.tb_next is not None:
-        tb = tb.tb_next
-    top = str(tb.tb_frame.f_globals.get("__name__", "")).split(".", 1)[0]
-    return top.startswith("bandprec_") or top in _own_packages()
-
-
-def _expected(exc: BaseException) -> bool:
-    """Whether ``exc`` reports a problem the user can fix (one line), not a bug (see :mod:`bandprec.errors`)."""
-    if isinstance(exc, (BandprecError, OSError, FloatingPointError, ImportError)):
-        return True
-    return isinstance(exc, ValueError) and _raised_in_own_code(exc)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -317,7 +329,7 @@ def _interrupted_at_exit(signum: int, frame: object) -> None:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    warnings.formatwarning = _one_line_warning  # a command's warnings are one line each, without source lines
+    warnings.formatwarning = one_line_warning  # a command's warnings are one line each, without source lines
     try:  # loading the plugins' entry points takes a moment: a Ctrl-C then is no traceback either
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -329,7 +341,7 @@ def _main(argv: Sequence[str] | None) -> int:
     try:
         code = int(args.func(args) or 0)
         sys.stdout.flush()  # here, not at exit: a closed pipe then raises where it is handled
-        return _rank_exit(code)
+        return rank_exit(code)
     except BrokenPipeError:  # the reader of our output went away (`bandprec eval … | head`): not an error
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes stdout at exit
@@ -341,45 +353,7 @@ def _main(argv: Sequence[str] | None) -> int:
     except Exception as exc:
         if args.traceback:
             raise
-        return _rank_exit(_report(exc))
-
-
-def _rank_exit(code: int) -> int:
-    """A rank of several ends at once (files are closed, its process group destroyed): the interpreter's teardown
-    can abort on the threads of torch.distributed still joinable (``terminate called without an active exception``),
-    which the launcher would take for a failed rank. Elsewhere: ``code``."""
-    from bandprec.training.distributed import joined
-
-    if not joined():
-        return code
-    with contextlib.suppress(Exception):
-        sys.stdout.flush()
-        sys.stderr.flush()
-    os._exit(code)
-
-def _report(exc: Exception) -> int:
-    """Print ``exc`` as the command's error (one line; a config error one line per problem); the exit code.
-
-    A rank of a launched run hands its line to the launcher, which prints the failed run's one line; under torchrun
-    each failing rank prints its own, naming itself; a rank that ended because another failed prints nothing."""
-    from bandprec.training.distributed import PeerFailure, rank_environment
-    from bandprec.training.launch import PEER_EXIT, report_rank_error
-
-    env = rank_environment()
-    if isinstance(exc, PeerFailure) and env is not None:
-        return PEER_EXIT
-    expected = _expected(exc)
-    kind = "error" if expected else f"internal error ({type(exc).__name__}; rerun with --traceback)"
-    lines = str(exc).strip().splitlines() or [type(exc).__name__]
-    # a config error lists one problem per line (task options, say): all of them; anything else: its first line
-    lines = lines if isinstance(exc, ConfigError) else lines[:1]
-    if env is not None and env["WORLD_SIZE"] > 1 and not report_rank_error(kind, "; ".join(lines)):
-        lines = [f"rank {env['RANK']}: {line}" for line in lines]
-    elif env is not None and env["WORLD_SIZE"] > 1:
-        lines = []
-    for line in lines:
-        print(f"bandprec: {kind}: {cut_message(line)}", file=sys.stderr)
-    return 2 if expected else 1
+        return rank_exit(report(exc))
 
 
 if __name__ == "__main__":
