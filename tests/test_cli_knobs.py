@@ -119,9 +119,9 @@ def test_show_asks_for_urdf_in_cli_words(tmp_path, monkeypatch, capsys):
 
 
 def test_no_tasks_names_the_plugin_distributions(monkeypatch, capsys):
-    from bandprec import tasks
+    from bandprec.tasks import registry
 
-    monkeypatch.setattr(tasks, "available_tasks", lambda: {})
+    monkeypatch.setattr(registry, "available_tasks", lambda: {})
     assert cli.main(["tasks"]) == 0
     assert "bandprec-reaching" in capsys.readouterr().out
 

@@ -94,7 +94,7 @@ def test_a_negative_number_in_exponent_notation_is_a_value():
     args = build_parser().parse_args(["train", "toy", "--lr", "-9.254e-1", "--lr-decay", "-1E3", "--seed", "-3"])
     assert (args.lr, args.lr_decay, args.seed) == (-0.9254, -1000.0, -3)
     code, _, err = run_here(["train", "toy", "--lr", "-9.254e-1"])
-    assert code == 2 and err == "bandprec: error: lr must be positive, got -0.9254\n", err
+    assert code == 2 and err == "bandprec: error: --lr must be a positive number, got -0.9254\n", err
 
 
 def test_eval_on_a_full_disk_names_the_file_and_does_not_advise_a_resume(tmp_path, monkeypatch):

@@ -6,7 +6,9 @@ distribution with an entry point, into a temporary folder) and trained and evalu
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,8 +23,18 @@ from bandprec.model import robots
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "minimal_plugin"
-sys.path.insert(0, str(EXAMPLE / "src"))
-from bandprec_minimal import HOME, Minimal  # noqa: E402 (the example's own folder)
+
+
+def _example_module():
+    """The example's module, loaded from its file (not put on sys.path: no other test sees it as a plugin)."""
+    spec = importlib.util.spec_from_file_location("bandprec_minimal", EXAMPLE / "src" / "bandprec_minimal" / "__init__.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_example = _example_module()
+HOME, Minimal = _example.HOME, _example.Minimal
 
 
 def test_the_contract_requires_three_methods():
@@ -88,10 +100,11 @@ def test_the_defaults_schedule_test_set_and_evaluation():
 
 
 def test_the_example_installs_as_a_plugin_trains_and_evaluates(tmp_path):
-    target = tmp_path / "site"
+    target, source = tmp_path / "site", tmp_path / "minimal_plugin"
+    shutil.copytree(EXAMPLE, source)  # a copy: the build leaves its egg-info beside the sources, not in the repository
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation", "--no-index",
-         "--target", str(target), str(EXAMPLE)],
+         "--target", str(target), str(source)],
         check=True, timeout=300, capture_output=True,
     )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(target), os.environ.get("PYTHONPATH", "")])}
