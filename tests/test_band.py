@@ -11,6 +11,7 @@ import re
 
 import numpy as np
 import pytest
+from _strategies import arrays, floats, spd_band
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
@@ -21,17 +22,34 @@ pytestmark = pytest.mark.usefixtures("kernel_path")
 
 SETTINGS = settings(max_examples=30, deadline=None)
 
-seeds = st.integers(0, 2**32 - 1)
-
 
 # --------------------------------------------------------------------------- helpers
 
 
-def random_stencil(rng: np.random.Generator, bsz: int, rows: int, m: int, s_len: int, d: int, first: int):
-    blocks = rng.standard_normal((bsz, rows, m, s_len, d))
-    weights = rng.uniform(0.0, 2.0, (bsz, rows, m))
-    weights[rng.random(weights.shape) < 0.2] = 0.0  # some exact zeros: non-negative, not positive
-    return blocks, weights, first
+@st.composite
+def stencils(draw, bsz: int, rows: int, m: int, s_len: int, d: int, first: int):
+    """(blocks [B, rows, m, S, d] in ±3, weights [B, rows, m] in [0, 2] with some exact zeros (non-negative, not
+    positive), first). One array is drawn for both: the weights are its last column, mapped to
+    max(0, 1.25 (x + 0.6)), zero for a fifth of [−1, 1]."""
+    raw = draw(arrays((bsz, rows, m, s_len * d + 1), -1.0, 1.0))
+    blocks = 3.0 * raw[..., :-1].reshape(bsz, rows, m, s_len, d)
+    return blocks, np.maximum(0.0, 1.25 * (raw[..., -1] + 0.6)), first
+
+
+@st.composite
+def sized_stencils(draw):
+    """(n, one stencil) with B, d drawn and the stencil's sizes drawn in the ranges of ``stencil_sizes``."""
+    bsz, n, d = draw(st.integers(1, 4)), draw(st.integers(1, 12)), draw(st.integers(1, 4))
+    s_len, m, rows, first_shift = (draw(stencil_sizes[k]) for k in ("s_len", "m", "rows", "first_shift"))
+    first = first_shift - (s_len - 1) // 2  # slots fall before 0 and (rows > n) beyond n − 1
+    return n, draw(stencils(bsz, rows, m, s_len, d, first))
+
+
+def fixed_stencil(bsz, n, d, s_len, m, rows, first_shift):
+    """An @example's case for ``sized_stencils``: fixed data of the given sizes."""
+    rng = np.random.default_rng(0)
+    weights = rng.uniform(0.0, 2.0, (bsz, rows, m)) * (np.arange(rows * m).reshape(1, rows, m) % 5 != 0)
+    return n, (rng.standard_normal((bsz, rows, m, s_len, d)), weights, first_shift - (s_len - 1) // 2)
 
 
 def dense_jacobian(blocks: np.ndarray, first: int, n: int) -> np.ndarray:
@@ -93,10 +111,6 @@ def random_spd_band(rng: np.random.Generator, bsz: int, size: int, u: int) -> np
 
 
 stencil_sizes = dict(
-    seed=seeds,
-    bsz=st.integers(1, 4),
-    n=st.integers(1, 12),
-    d=st.integers(1, 4),
     s_len=st.integers(1, 4),
     m=st.integers(1, 5),
     rows=st.integers(1, 14),
@@ -105,13 +119,12 @@ stencil_sizes = dict(
 
 
 @SETTINGS
-@given(**stencil_sizes)
-@example(seed=0, bsz=2, n=1, d=3, s_len=4, m=2, rows=3, first_shift=-3)  # n < S, every row clipped
-@example(seed=1, bsz=1, n=12, d=1, s_len=1, m=1, rows=12, first_shift=0)  # diagonal H
-def test_gauss_newton_equals_dense(seed, bsz, n, d, s_len, m, rows, first_shift):
-    rng = np.random.default_rng(seed)
-    first = first_shift - (s_len - 1) // 2  # slots fall before 0 and (rows > n) beyond n − 1
-    st_ = random_stencil(rng, bsz, rows, m, s_len, d, first)
+@given(sized_stencils())
+@example(fixed_stencil(bsz=2, n=1, d=3, s_len=4, m=2, rows=3, first_shift=-3))  # n < S, every row clipped
+@example(fixed_stencil(bsz=1, n=12, d=1, s_len=1, m=1, rows=12, first_shift=0))  # diagonal H
+def test_gauss_newton_equals_dense(case):
+    n, st_ = case
+    bsz, rows, m, s_len, d = st_[0].shape
     ab = band.gauss_newton([st_], n)
     assert ab.shape == (bsz, n * d, s_len * d)
     expected = dense_gauss_newton([st_], n)
@@ -126,25 +139,24 @@ def _valid_mask(size: int, u1: int) -> np.ndarray:
     return (j + r < size).astype(float)
 
 
+@st.composite
+def two_stencils(draw):
+    """(n, two stencils of B, d in common, each with its own sizes and first slot, a damping, a right-hand side)."""
+    bsz, n, d = draw(st.integers(1, 4)), draw(st.integers(1, 12)), draw(st.integers(1, 4))
+    pair = []
+    for _ in range(2):
+        s_len, m, rows, first = draw(st.integers(1, 4)), draw(st.integers(1, 5)), draw(st.integers(1, 14)), draw(
+            st.integers(-5, 3)
+        )
+        pair.append(draw(stencils(bsz, rows, m, s_len, d, first)))
+    return n, pair, draw(floats(0.1, 2.0)), draw(arrays((bsz, n * d)))
+
+
 @SETTINGS
-@given(
-    seed=seeds,
-    bsz=st.integers(1, 4),
-    n=st.integers(1, 12),
-    d=st.integers(1, 4),
-    s1=st.integers(1, 4),
-    s2=st.integers(1, 4),
-    m1=st.integers(1, 5),
-    m2=st.integers(1, 5),
-    rows1=st.integers(1, 14),
-    rows2=st.integers(1, 14),
-    first1=st.integers(-5, 3),
-    first2=st.integers(-5, 3),
-)
-def test_gauss_newton_two_stencils_is_sum(seed, bsz, n, d, s1, s2, m1, m2, rows1, rows2, first1, first2):
-    rng = np.random.default_rng(seed)
-    a = random_stencil(rng, bsz, rows1, m1, s1, d, first1)
-    b = random_stencil(rng, bsz, rows2, m2, s2, d, first2)
+@given(two_stencils())
+def test_gauss_newton_two_stencils_is_sum(case):
+    n, (a, b), lam, rhs = case
+    bsz, d, s1, s2 = a[0].shape[0], a[0].shape[4], a[0].shape[3], b[0].shape[3]
     ab = band.gauss_newton([a, b], n)
     assert ab.shape == (bsz, n * d, max(s1, s2) * d)
     expected = dense_gauss_newton([a, b], n)
@@ -152,26 +164,34 @@ def test_gauss_newton_two_stencils_is_sum(seed, bsz, n, d, s1, s2, m1, m2, rows1
     # order of the stencils does not matter
     assert_close(to_dense(band.gauss_newton([b, a], n)), expected, 1e-12)
     # end to end: with damping the assembled band solves like the dense matrix
-    lam = float(rng.uniform(0.1, 2.0))
-    rhs = rng.standard_normal((bsz, n * d))
     x = band.solve(ab, rhs, damping=lam)
     ref = np.linalg.solve(expected + lam * np.eye(n * d), rhs[..., None])[..., 0]
     assert_close(x, ref, 1e-9)
 
 
+@st.composite
+def gradient_stencils(draw):
+    """(n, one or two stencils of blocks and signed coefficients)."""
+    bsz, n, d = draw(st.integers(1, 4)), draw(st.integers(1, 12)), draw(st.integers(1, 4))
+    s_len, m, rows, first = (draw(stencil_sizes[k]) for k in ("s_len", "m", "rows", "first_shift"))
+    sizes = [(rows, m, s_len, first)]
+    if draw(st.booleans()):
+        sizes.append((draw(st.integers(1, 9)), 2, draw(st.integers(1, 4)), draw(st.integers(-4, 2))))
+    out = []
+    for rows, m, s_len, first in sizes:  # blocks and coefficients (the last column) from one array
+        raw = draw(arrays((bsz, rows, m, s_len * d + 1)))
+        out.append((raw[..., :-1].reshape(bsz, rows, m, s_len, d), raw[..., -1], first))
+    return n, out
+
+
 @SETTINGS
-@given(**stencil_sizes, two=st.booleans())
-def test_gradient_equals_dense(seed, bsz, n, d, s_len, m, rows, first_shift, two):
-    rng = np.random.default_rng(seed)
-    stencils = [(rng.standard_normal((bsz, rows, m, s_len, d)), rng.standard_normal((bsz, rows, m)), first_shift)]
-    if two:
-        r2, s2 = int(rng.integers(1, 10)), int(rng.integers(1, 5))
-        stencils.append(
-            (rng.standard_normal((bsz, r2, 2, s2, d)), rng.standard_normal((bsz, r2, 2)), int(rng.integers(-4, 3)))
-        )
-    g = band.gradient(stencils, n)
+@given(gradient_stencils())
+def test_gradient_equals_dense(case):
+    n, stencils_ = case
+    bsz, d = stencils_[0][0].shape[0], stencils_[0][0].shape[4]
+    g = band.gradient(stencils_, n)
     assert g.shape == (bsz, n, d)
-    assert_close(g.reshape(bsz, n * d), dense_gradient(stencils, n), 1e-12)
+    assert_close(g.reshape(bsz, n * d), dense_gradient(stencils_, n), 1e-12)
 
 
 def test_gauss_newton_known_small_case():
@@ -199,22 +219,31 @@ def test_assembly_rejects_bad_stencils():
 # --------------------------------------------------------------------------- solve
 
 
+@st.composite
+def solve_cases(draw):
+    """(dense SPD band matrices, half-bandwidth u (may exceed N − 1), junk for the offsets beyond N − 1, rhs)."""
+    bsz, size, u = draw(st.integers(1, 5)), draw(st.integers(1, 40)), draw(st.integers(0, 12))
+    junk = draw(arrays((bsz, size, max(0, u - size + 1))))
+    return draw(spd_band(bsz, size, u)), u, junk, draw(arrays((bsz, size)))
+
+
+def fixed_solve_case(bsz, size, u):
+    """An @example's case for ``solve_cases``: a fixed diagonally dominant band matrix."""
+    rng = np.random.default_rng(3)
+    return random_spd_band(rng, bsz, size, u), u, rng.standard_normal((bsz, size, max(0, u - size + 1))), np.ones(
+        (bsz, size)
+    )
+
+
 @SETTINGS
-@given(
-    seed=seeds,
-    bsz=st.integers(1, 5),
-    size=st.integers(1, 40),
-    u=st.integers(0, 12),
-    damping=st.one_of(st.just(0.0), st.floats(1e-6, 10.0)),
-)
-@example(seed=3, bsz=2, size=3, u=7, damping=0.0)  # band wider than the matrix
-def test_solve_equals_dense(seed, bsz, size, u, damping):
-    rng = np.random.default_rng(seed)
-    dense = random_spd_band(rng, bsz, size, u)
+@given(case=solve_cases(), damping=st.one_of(st.just(0.0), st.floats(1e-6, 10.0)))
+@example(case=fixed_solve_case(bsz=2, size=3, u=7), damping=0.0)  # band wider than the matrix
+def test_solve_equals_dense(case, damping):
+    dense, u, junk, rhs = case
+    bsz, size, _ = dense.shape
     ab = band.dense_to_band(dense, min(u, size - 1))
     if u > size - 1:  # a wide band: the extra offsets hold no entry (fill them with junk)
-        ab = np.concatenate([ab, rng.standard_normal((bsz, size, u - size + 1))], axis=2)
-    rhs = rng.standard_normal((bsz, size))
+        ab = np.concatenate([ab, junk], axis=2)
     ab_copy, rhs_copy = ab.copy(), rhs.copy()
     x = band.solve(ab, rhs, damping=damping)
     ref = np.linalg.solve(dense + damping * np.eye(size), rhs[..., None])[..., 0]
@@ -234,33 +263,49 @@ def test_solve_damping_makes_zero_matrix_solvable():
         band.solve(ab, rhs)
 
 
+@st.composite
+def round_trip_cases(draw):
+    """(dense SPD band matrices [3, N, N], u ≤ N − 1, band storage [2, N, u + 1])."""
+    size = draw(st.integers(1, 30))
+    u = min(draw(st.integers(0, 6)), size - 1)
+    return draw(spd_band(3, size, u)), u, draw(arrays((2, size, u + 1)))
+
+
 @SETTINGS
-@given(seed=seeds, size=st.integers(1, 30), u=st.integers(0, 6))
-def test_round_trip(seed, size, u):
-    rng = np.random.default_rng(seed)
-    u = min(u, size - 1)
-    dense = random_spd_band(rng, 3, size, u)
+@given(round_trip_cases())
+def test_round_trip(case):
+    dense, u, ab2 = case
+    size = dense.shape[1]
     ab = band.dense_to_band(dense, u)
     assert ab.shape == (3, size, u + 1)
     np.testing.assert_array_equal(band.band_to_dense(ab), dense)
     # and the other way, for band storage whose unused corner (j + r ≥ N) is zero
-    ab2 = rng.standard_normal((2, size, u + 1)) * _valid_mask(size, u + 1)
+    ab2 = ab2 * _valid_mask(size, u + 1)
     np.testing.assert_array_equal(band.dense_to_band(band.band_to_dense(ab2), u), ab2)
     dense2 = band.band_to_dense(ab2)
     np.testing.assert_array_equal(dense2, dense2.transpose(0, 2, 1))
 
 
+@st.composite
+def indefinite_cases(draw):
+    """(dense SPD band matrices [4, N, N], u ≤ N − 1, a right-hand side [4, N])."""
+    size = draw(st.integers(1, 25))
+    u = min(draw(st.integers(0, 6)), size - 1)
+    return draw(spd_band(4, size, u)), u, draw(arrays((4, size)))
+
+
 @SETTINGS
-@given(seed=seeds, size=st.integers(1, 25), u=st.integers(0, 6), pos=st.integers(0, 24), bad=st.integers(0, 3))
-@example(seed=0, size=6, u=2, pos=3, bad=2)
-def test_not_positive_definite_names_sample(seed, size, u, pos, bad):
-    rng = np.random.default_rng(seed)
-    u, pos = min(u, size - 1), pos % size
-    dense = random_spd_band(rng, 4, size, u)
+@given(case=indefinite_cases(), pos=st.integers(0, 24), bad=st.integers(0, 3))
+@example(case=(random_spd_band(np.random.default_rng(0), 4, 6, 2), 2, np.ones((4, 6))), pos=3, bad=2)
+def test_not_positive_definite_names_sample(case, pos, bad):
+    dense, u, rhs = case
+    size = dense.shape[1]
+    pos = pos % size
+    dense = dense.copy()
     dense[bad, pos, pos] = -5.0 - np.abs(dense[bad]).sum()  # indefinite; leading minors 1..pos stay PD
     ab = band.dense_to_band(dense, u)
     with pytest.raises(band.NotPositiveDefiniteError) as info:
-        band.solve(ab, rng.standard_normal((4, size)))
+        band.solve(ab, rhs)
     err = info.value
     assert err.sample == bad
     assert err.minor == pos + 1

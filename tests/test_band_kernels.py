@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _strategies import arrays, banded_factors, floats
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -13,9 +14,6 @@ from bandprec.linalg import band
 from bandprec.linalg.trust_region import trust_region_steps
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="bandprec._native._kernels is not built")
-
-seeds = st.integers(0, 2**32 - 1)
-
 
 def on_both_paths(monkeypatch: pytest.MonkeyPatch, fn):
     """``fn()`` with the compiled kernels and with the Python reference (BANDPREC_KERNELS)."""
@@ -32,27 +30,38 @@ def close(got: np.ndarray, want: np.ndarray, rel: float = 1e-12) -> None:
     np.testing.assert_allclose(got, want, rtol=0, atol=rel * scale)
 
 
-def random_stencils(rng: np.random.Generator, bsz: int, n: int, d: int) -> list[band.Stencil]:
-    """1–3 stencils of random widths, offsets and magnitudes; some blocks and weights broadcast views."""
+WEIGHTS = st.one_of(st.just(0.0), floats(0.0, 2.0))  # some rows weigh nothing
+
+
+@st.composite
+def random_stencils(draw, bsz: int, n: int, d: int) -> list[band.Stencil]:
+    """1–3 stencils of drawn widths, offsets and magnitudes; some blocks and weights broadcast views."""
     out = []
-    for _ in range(rng.integers(1, 4)):
-        s_len, m = int(rng.integers(1, 4)), int(rng.integers(1, 5))
+    for _ in range(draw(st.integers(1, 3))):
+        s_len, m = draw(st.integers(1, 3)), draw(st.integers(1, 4))
         rows = n + 1
-        first = int(rng.integers(-s_len, 2))
-        lead = (bsz if rng.random() < 0.7 else 1, rows if rng.random() < 0.7 else 1)
-        blocks = np.broadcast_to(rng.standard_normal((*lead, m, s_len, d)) * 10.0 ** rng.uniform(-3, 5), (bsz, rows, m, s_len, d))
-        weights = rng.uniform(0, 2, (bsz, rows, m)) * (rng.random((bsz, rows, m)) < 0.8)  # some rows weigh nothing
-        if rng.random() < 0.3:
+        first = draw(st.integers(-s_len, 1))
+        lead = (bsz if draw(st.booleans()) else 1, rows if draw(st.booleans()) else 1)
+        magnitude = 10.0 ** draw(floats(-3.0, 5.0))
+        blocks = np.broadcast_to(draw(arrays((*lead, m, s_len, d))) * magnitude, (bsz, rows, m, s_len, d))
+        weights = draw(arrays((bsz, rows, m), elements=WEIGHTS))
+        if draw(st.booleans()):
             weights = np.broadcast_to(weights[:1, :1], weights.shape)
         out.append((blocks, weights, first))
     return out
 
 
+@st.composite
+def assembly_cases(draw):
+    bsz, n, d = draw(st.integers(1, 4)), draw(st.integers(1, 12)), draw(st.integers(1, 3))
+    return n, draw(random_stencils(bsz, n, d))
+
+
 @settings(max_examples=60, deadline=None)
-@given(seed=seeds, bsz=st.integers(1, 4), n=st.integers(1, 12), d=st.integers(1, 3), threads=st.integers(1, 3))
-def test_assembly_matches_python(seed, bsz, n, d, threads):
-    rng = np.random.default_rng(seed)
-    stencils = random_stencils(rng, bsz, n, d)
+@given(case=assembly_cases(), threads=st.integers(1, 3))
+def test_assembly_matches_python(case, threads):
+    n, stencils = case
+    bsz, d = stencils[0][0].shape[0], stencils[0][0].shape[4]
     with pytest.MonkeyPatch.context() as mp:
         h = on_both_paths(mp, lambda: band.gauss_newton(stencils, n, threads=threads))
         g = on_both_paths(mp, lambda: band.gradient(stencils, n, threads=threads))
@@ -62,24 +71,27 @@ def test_assembly_matches_python(seed, bsz, n, d, threads):
         close(g[0][b], g[1][b])
 
 
-def spd_band(rng: np.random.Generator, bsz: int, size: int, u: int, decades: float) -> np.ndarray:
-    """Band storage of positive definite band matrices with eigenvalues over ``decades`` decades."""
-    dense = np.zeros((bsz, size, size))
-    for b in range(bsz):
-        j = rng.standard_normal((size + u, size)) * np.logspace(0, -decades / 2, size)
-        for r in range(size):  # keep the band: zero J's entries that would couple unknowns further than u apart
-            j[:, r][np.abs(np.arange(size + u) - r) > u // 2] = 0.0
-        dense[b] = j.T @ j + 1e-12 * np.eye(size)
+@st.composite
+def spd_band(draw, bsz: int, size: int, u: int, decades: float) -> np.ndarray:
+    """Band storage of positive definite band matrices with eigenvalues over ``decades`` decades: JᵀJ of band
+    Jacobians [N + u, N] whose diagonal is bounded away from zero (tests/_strategies.banded_factors), columns
+    scaled over ``decades``/2 decades; J's entries that would couple unknowns further than u apart are zero."""
+    j = draw(banded_factors(bsz, size + u, size, u // 2, wrap=False)) * np.logspace(0, -decades / 2, size)
+    dense = j.transpose(0, 2, 1) @ j + 1e-12 * np.eye(size)
     return band.dense_to_band(dense, u)
 
 
+@st.composite
+def band_cases(draw, max_bsz: int, min_size: int, max_size: int, min_u: int, decades: float):
+    """(band storage [B, N, u + 1] of SPD matrices, a vector [B, N])."""
+    bsz, size, u = draw(st.integers(1, max_bsz)), draw(st.integers(min_size, max_size)), draw(st.integers(min_u, 6))
+    return draw(spd_band(bsz, size, u, decades)), draw(arrays((bsz, size)))
+
+
 @settings(max_examples=40, deadline=None)
-@given(seed=seeds, bsz=st.integers(1, 4), size=st.integers(1, 40), u=st.integers(0, 6), threads=st.integers(1, 3),
-       damping=st.sampled_from([0.0, 1e-3, 1.0]))
-def test_matvec_and_solve_match_python(seed, bsz, size, u, threads, damping):
-    rng = np.random.default_rng(seed)
-    ab = spd_band(rng, bsz, size, u, 6.0)
-    x = rng.standard_normal((bsz, size))
+@given(case=band_cases(4, 1, 40, 0, 6.0), threads=st.integers(1, 3), damping=st.sampled_from([0.0, 1e-3, 1.0]))
+def test_matvec_and_solve_match_python(case, threads, damping):
+    ab, x = case
     with pytest.MonkeyPatch.context() as mp:
         hx = on_both_paths(mp, lambda: band.matvec(ab, x, threads=threads))
         sol = on_both_paths(mp, lambda: band.solve(ab, x, damping=damping, threads=threads))
@@ -87,15 +99,28 @@ def test_matvec_and_solve_match_python(seed, bsz, size, u, threads, damping):
     np.testing.assert_array_equal(sol[0], sol[1])  # the same dpbsv (SciPy's LAPACK)
 
 
+@st.composite
+def low_rank_parts(draw, bsz: int, size: int, rank: int) -> list[np.ndarray | None]:
+    """A [N, rank] low-rank factor for most samples (none where rank = 0)."""
+    return [draw(arrays((size, rank))) if rank and draw(st.booleans()) else None for _ in range(bsz)]
+
+
+@st.composite
+def trust_region_cases(draw):
+    """(band storage, gradients of magnitudes over 4 decades, low-rank parts)."""
+    ab, g = draw(band_cases(5, 2, 60, 1, 8.0))
+    bsz, size = g.shape
+    g = g * 10.0 ** draw(arrays((bsz, 1), -2.0, 2.0))
+    return ab, g, draw(low_rank_parts(bsz, size, draw(st.integers(0, 3))))
+
+
 @settings(max_examples=40, deadline=None)
-@given(seed=seeds, bsz=st.integers(1, 5), size=st.integers(2, 60), u=st.integers(1, 6), rank=st.integers(0, 3),
-       radius=st.floats(1e-3, 1e3), min_damping=st.sampled_from([0.0, 1e-6, 1e-2]), threads=st.integers(1, 3))
-def test_trust_region_steps_match_python(seed, bsz, size, u, rank, radius, min_damping, threads):
+@given(case=trust_region_cases(), radius=st.floats(1e-3, 1e3), min_damping=st.sampled_from([0.0, 1e-6, 1e-2]),
+       threads=st.integers(1, 3))
+def test_trust_region_steps_match_python(case, radius, min_damping, threads):
     """The same Moré–Sorensen iterates: steps, dampings and curvatures agree to rounding (1e-9 relative)."""
-    rng = np.random.default_rng(seed)
-    ab = spd_band(rng, bsz, size, u, 8.0)
-    g = rng.standard_normal((bsz, size)) * 10.0 ** rng.uniform(-2, 2, (bsz, 1))
-    low_rank = [rng.standard_normal((size, rank)) if rank and rng.random() < 0.7 else None for _ in range(bsz)]
+    ab, g, low_rank = case
+    bsz = len(g)
     with pytest.MonkeyPatch.context() as mp:
         got, want = on_both_paths(
             mp, lambda: trust_region_steps(ab, g, radius, min_damping=min_damping, low_rank=low_rank, threads=threads)

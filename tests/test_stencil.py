@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _strategies import arrays
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
@@ -15,7 +16,6 @@ from bandprec.residuals import stencil
 
 SETTINGS = settings(max_examples=40, deadline=None)
 
-seeds = st.integers(0, 2**32 - 1)
 los = st.integers(-3, 0)
 his = st.integers(0, 3)
 horizons = st.integers(1, 6)
@@ -42,17 +42,27 @@ def reference_windows(q: np.ndarray, q_start: np.ndarray, offsets: tuple[int, ..
     return out
 
 
-def random_trajectory(rng: np.random.Generator, bsz: int, t_last: int, dof: int):
-    return rng.standard_normal((bsz, t_last, dof)), rng.standard_normal((bsz, 2, dof))
+@st.composite
+def trajectories(draw):
+    """(q [B, T, D], q_start [B, 2, D]) of any knots: the windows and the folding are linear in them."""
+    bsz, t_last, dof = draw(st.integers(1, 3)), draw(horizons), draw(st.integers(1, 4))
+    knots = draw(arrays((bsz, t_last + 2, dof)))  # one array: q_start, then q
+    return knots[:, 2:], knots[:, :2]
+
+
+def fixed_trajectory(bsz: int, t_last: int, dof: int) -> tuple[np.ndarray, np.ndarray]:
+    """An @example's trajectory: distinct knots, so that a wrong slot shows."""
+    knots = np.arange(bsz * (t_last + 2) * dof, dtype=float).reshape(bsz, t_last + 2, dof) * 0.37 - 1.0
+    return knots[:, 2:], knots[:, :2]
 
 
 @SETTINGS
-@given(seed=seeds, lo=los, hi=his, t_last=horizons, bsz=st.integers(1, 3), dof=st.integers(1, 4))
-@example(seed=0, lo=-3, hi=3, t_last=1, bsz=2, dof=2)
-@example(seed=1, lo=0, hi=0, t_last=1, bsz=1, dof=1)
-def test_windows_match_reference(seed, lo, hi, t_last, bsz, dof):
-    rng = np.random.default_rng(seed)
-    q, q_start = random_trajectory(rng, bsz, t_last, dof)
+@given(lo=los, hi=his, traj=trajectories())
+@example(lo=-3, hi=3, traj=fixed_trajectory(bsz=2, t_last=1, dof=2))
+@example(lo=0, hi=0, traj=fixed_trajectory(bsz=1, t_last=1, dof=1))
+def test_windows_match_reference(lo, hi, traj):
+    q, q_start = traj
+    bsz, t_last, dof = q.shape
     offsets = tuple(range(lo, hi + 1))
     win = stencil.windows(q, q_start, offsets)
     assert win.shape == (bsz, t_last + 1, hi - lo + 1, dof)
@@ -63,11 +73,11 @@ def test_windows_match_reference(seed, lo, hi, t_last, bsz, dof):
 
 
 @SETTINGS
-@given(seed=seeds, t_last=horizons, bsz=st.integers(1, 3), dof=st.integers(1, 4), dt=st.floats(1e-3, 1.0))
-@example(seed=0, t_last=1, bsz=1, dof=1, dt=0.008)
-def test_velocity_and_acceleration_formulas(seed, t_last, bsz, dof, dt):
-    rng = np.random.default_rng(seed)
-    q, q_start = random_trajectory(rng, bsz, t_last, dof)
+@given(traj=trajectories(), dt=st.floats(1e-3, 1.0))
+@example(traj=fixed_trajectory(bsz=1, t_last=1, dof=1), dt=0.008)
+def test_velocity_and_acceleration_formulas(traj, dt):
+    q, q_start = traj
+    bsz, t_last, dof = q.shape
     win = stencil.windows(q, q_start, stencil.DYNAMICS_OFFSETS)
     v = stencil.velocity(win, dt)
     a = stencil.acceleration(win, dt)
@@ -107,24 +117,34 @@ def apply_folded(free: np.ndarray, start_jac: np.ndarray, offsets, q: np.ndarray
     return r
 
 
-@SETTINGS
-@given(
-    seed=seeds,
-    lo=los,
-    hi=his,
-    t_last=horizons,
-    bsz=st.integers(1, 3),
-    m=st.integers(1, 3),
-    dof=st.integers(1, 3),
-)
-@example(seed=0, lo=-3, hi=3, t_last=1, bsz=1, m=2, dof=2)  # T = 1, stencil width 7
-@example(seed=1, lo=-1, hi=1, t_last=1, bsz=2, m=1, dof=3)  # the dynamics stencil with T = 1
-@example(seed=2, lo=-2, hi=3, t_last=3, bsz=1, m=1, dof=1)  # T smaller than the width
-@example(seed=3, lo=0, hi=0, t_last=2, bsz=1, m=1, dof=1)
-def test_fold_boundary_is_exact(seed, lo, hi, t_last, bsz, m, dof):
-    rng = np.random.default_rng(seed)
+@st.composite
+def fold_cases(draw, bsz: tuple[int, int] = (1, 3), m: tuple[int, int] = (1, 3)):
+    """(offsets, a window Jacobian [B, T+1, m, S, D], three trajectories to apply it to); B and m in the ranges."""
+    lo, hi, t_last = draw(los), draw(his), draw(horizons)
+    bsz, m, dof = draw(st.integers(*bsz)), draw(st.integers(*m)), draw(st.integers(1, 3))
     offsets = tuple(range(lo, hi + 1))
-    jac = rng.standard_normal((bsz, t_last + 1, m, len(offsets), dof))
+    jac = draw(arrays((bsz, t_last + 1, m, len(offsets), dof)))
+    knots = draw(arrays((3, bsz, t_last + 2, dof)))  # one array for the three trajectories
+    return offsets, jac, [(k[:, 2:], k[:, :2]) for k in knots]
+
+
+def fixed_fold_case(lo: int, hi: int, t_last: int, bsz: int, m: int, dof: int):
+    """An @example's case for ``fold_cases``."""
+    offsets = tuple(range(lo, hi + 1))
+    jac = np.cos(np.arange(bsz * (t_last + 1) * m * len(offsets) * dof)).reshape(bsz, t_last + 1, m, len(offsets), dof)
+    q, q_start = fixed_trajectory(bsz, t_last, dof)
+    return offsets, jac, [(q, q_start), (-q, q_start), (q**2, np.sin(q_start))]
+
+
+@SETTINGS
+@given(fold_cases())
+@example(fixed_fold_case(lo=-3, hi=3, t_last=1, bsz=1, m=2, dof=2))  # T = 1, stencil width 7
+@example(fixed_fold_case(lo=-1, hi=1, t_last=1, bsz=2, m=1, dof=3))  # the dynamics stencil with T = 1
+@example(fixed_fold_case(lo=-2, hi=3, t_last=3, bsz=1, m=1, dof=1))  # T smaller than the width
+@example(fixed_fold_case(lo=0, hi=0, t_last=2, bsz=1, m=1, dof=1))
+def test_fold_boundary_is_exact(case):
+    offsets, jac, trajs = case
+    bsz, t_last, m, dof = jac.shape[0], jac.shape[1] - 1, jac.shape[2], jac.shape[4]
     jac_copy = jac.copy()
     free, start_jac = stencil.fold_boundary(jac, offsets, start=True)
     np.testing.assert_array_equal(jac, jac_copy)  # input untouched
@@ -136,8 +156,7 @@ def test_fold_boundary_is_exact(seed, lo, hi, t_last, bsz, m, dof):
             if not 1 <= t + o <= t_last:
                 np.testing.assert_array_equal(free[:, t, :, s], 0.0)
     # the folded map reproduces the linear map through the windows, for several q
-    for _ in range(3):
-        q, q_start = random_trajectory(rng, bsz, t_last, dof)
+    for q, q_start in trajs:
         win = stencil.windows(q, q_start, offsets)
         r = np.einsum("btmsd,btsd->btm", jac, win)
         np.testing.assert_allclose(apply_folded(free, start_jac, offsets, q, q_start), r, rtol=1e-12, atol=1e-12)
@@ -148,14 +167,12 @@ def test_fold_boundary_is_exact(seed, lo, hi, t_last, bsz, m, dof):
 
 
 @SETTINGS
-@given(seed=seeds, lo=los, hi=his, t_last=horizons, dof=st.integers(1, 3))
-def test_fold_boundary_gives_the_derivative(seed, lo, hi, t_last, dof):
+@given(fold_cases(bsz=(1, 1), m=(2, 2)))
+def test_fold_boundary_gives_the_derivative(case):
     """The folded blocks are ∂r/∂q_k: finite differences of r(q) (linear, so exact up to rounding)."""
-    rng = np.random.default_rng(seed)
-    offsets = tuple(range(lo, hi + 1))
-    jac = rng.standard_normal((1, t_last + 1, 2, len(offsets), dof))
+    offsets, jac, ((q, q_start), *_) = case
+    t_last, dof = jac.shape[1] - 1, jac.shape[4]
     free, start_jac = stencil.fold_boundary(jac, offsets, start=True)
-    q, q_start = random_trajectory(rng, 1, t_last, dof)
 
     def r(q_, qs_):
         return np.einsum("btmsd,btsd->btm", jac, stencil.windows(q_, qs_, offsets))[0]
