@@ -10,29 +10,44 @@ import functools
 import numpy as np
 import pytest
 import torch
-from _trajectories import DT, D, make_trajectory
+from _strategies import arrays, away_from_zero, ur10_motions
+from _trajectories import DT, D
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
 from bandprec.linalg import band
 from bandprec.linalg.trust_region import trust_region_steps
+from bandprec.residuals import ResidualContext
 
 # every test on the compiled kernels and on the Python reference path (tests/conftest.py)
 pytestmark = pytest.mark.usefixtures("kernel_path")
 
 SETTINGS = settings(max_examples=40, deadline=None)
-seeds = st.integers(0, 2**32 - 1)
 
 
-def random_psd_band(rng: np.random.Generator, bsz: int, size: int, u: int, spread: float) -> np.ndarray:
-    """Positive semi-definite band matrices with eigenvalues spread over ``spread`` decades (dense)."""
+@st.composite
+def psd_band(draw, bsz: int, size: int, u: int, spread: float) -> np.ndarray:
+    """Positive semi-definite band matrices with eigenvalues spread over ``spread`` decades (dense).
+
+    JᵀJ of a band Jacobian of N or 2N rows (entries only where |i mod N − j| ≤ u // 2), whose entries at
+    i mod N = j are at least 0.5 in magnitude (so that the spread comes from the column scales, not from a
+    degenerate draw), columns scaled over ``spread`` decades in a drawn order. One array is drawn for the
+    batch: J's band entries, row by row, and a last column whose first N entries order the scales."""
+    half = u // 2
+    raw = draw(arrays((bsz, 2 * size, 2 * half + 2)))
+    rows_of = [draw(st.integers(1, 2)) * size for _ in range(bsz)]
+    cols = np.arange(2 * size)[:, None] % size + np.arange(-half, half + 1)  # the column of each band entry
+    inside = (cols >= 0) & (cols < size)
     out = np.zeros((bsz, size, size))
     for b in range(bsz):
-        rows = rng.integers(1, 3) * size
-        jac = rng.standard_normal((rows, size)) * np.logspace(-spread / 2, spread / 2, size)[rng.permutation(size)]
-        i, j = np.indices((rows, size))
-        jac[np.abs(i % size - j) > u // 2] = 0.0  # a banded Jacobian gives a banded JᵀJ
+        rows = rows_of[b]
+        entries = raw[b, :, :-1].copy()
+        entries[:, half] = away_from_zero(entries[:, half] * (2.5 / 3.0))
+        jac = np.zeros((2 * size, size))
+        r_idx = np.broadcast_to(np.arange(2 * size)[:, None], cols.shape)
+        jac[r_idx[inside], cols[inside]] = entries[inside]
+        jac = jac[:rows] * np.logspace(-spread / 2, spread / 2, size)[np.argsort(raw[b, :size, -1], kind="stable")]
         h = jac.T @ jac
         i, j = np.indices((size, size))
         h[np.abs(i - j) > u] = 0.0
@@ -48,25 +63,29 @@ def dense_step(h: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray:
     return np.linalg.solve(h + lam * np.eye(len(g)), g)
 
 
-problems = dict(
-    seed=seeds,
-    bsz=st.integers(1, 4),
-    size=st.integers(1, 40),
-    u=st.integers(0, 8),
-    spread=st.floats(0.0, 10.0),
-    radius_decades=st.floats(-4.0, 4.0),
-    min_damping=st.one_of(st.just(0.0), st.floats(1e-6, 10.0)),
-)
+@st.composite
+def problems(draw, bsz=(1, 4), size=(1, 40), u=(0, 8), spread=(0.0, 10.0), g_decades: float = 3.0):
+    """(dense PSD band matrices, u ≤ N − 1, gradients [B, N] in ±3 times 10^±``g_decades``)."""
+    bsz, size = draw(st.integers(*bsz)), draw(st.integers(*size))
+    u = min(draw(st.integers(*u)), size - 1)
+    dense = draw(psd_band(bsz, size, u, draw(st.floats(*spread))))
+    raw = draw(arrays((bsz, size + 1)))  # the gradients, then their decades
+    # entries at least 0.1 in magnitude, as a normal draw's are but for a few: the radius is relative to ‖g‖
+    # (a zero gradient: test_zero_matrix_and_zero_gradient)
+    g = away_from_zero(raw[:, :-1] * (2.9 / 3.0), 0.1)
+    return dense, u, g * 10.0 ** (raw[:, -1:] * g_decades / 3.0)
 
 
 @SETTINGS
-@given(**problems)
-def test_step_is_the_damped_solve_and_respects_the_region(seed, bsz, size, u, spread, radius_decades, min_damping):
-    rng = np.random.default_rng(seed)
-    u = min(u, size - 1)
-    dense = random_psd_band(rng, bsz, size, u, spread)
+@given(
+    problem=problems(),
+    radius_decades=st.floats(-4.0, 4.0),
+    min_damping=st.one_of(st.just(0.0), st.floats(1e-6, 10.0)),
+)
+def test_step_is_the_damped_solve_and_respects_the_region(problem, radius_decades, min_damping):
+    dense, u, g = problem
+    bsz = len(g)
     ab = band.dense_to_band(dense, u)
-    g = rng.standard_normal((bsz, size)) * 10.0 ** rng.uniform(-3, 3, (bsz, 1))
     radius = 10.0**radius_decades * np.linalg.norm(g, axis=1) / 10.0
     out = trust_region_steps(ab, g, radius, min_damping=min_damping, tolerance=0.1)
     norms = np.linalg.norm(out.steps, axis=1)
@@ -84,12 +103,10 @@ def test_step_is_the_damped_solve_and_respects_the_region(seed, bsz, size, u, sp
 
 
 @SETTINGS
-@given(seed=seeds, size=st.integers(1, 30), u=st.integers(0, 6), min_damping=st.floats(1e-3, 10.0))
-def test_plain_step_is_kept_where_it_fits(seed, size, u, min_damping):
-    rng = np.random.default_rng(seed)
-    u = min(u, size - 1)
-    dense = random_psd_band(rng, 2, size, u, 3.0)
-    g = rng.standard_normal((2, size))
+@given(problem=problems(bsz=(2, 2), size=(1, 30), u=(0, 6), spread=(3.0, 3.0), g_decades=0.0),
+       min_damping=st.floats(1e-3, 10.0))
+def test_plain_step_is_kept_where_it_fits(problem, min_damping):
+    dense, u, g = problem
     plain = np.stack([dense_step(dense[b], g[b], min_damping) for b in range(2)])
     radius = 1.01 * np.linalg.norm(plain, axis=1)
     out = trust_region_steps(band.dense_to_band(dense, u), g, radius, min_damping=min_damping)
@@ -101,14 +118,12 @@ def test_plain_step_is_kept_where_it_fits(seed, size, u, min_damping):
 
 
 @SETTINGS
-@given(seed=seeds, size=st.integers(1, 30), u=st.integers(0, 6), spread=st.floats(0.0, 8.0))
-def test_step_norm_falls_as_damping_grows(seed, size, u, spread):
-    rng = np.random.default_rng(seed)
-    u = min(u, size - 1)
-    dense = random_psd_band(rng, 1, size, u, spread)
+@given(problem=problems(bsz=(1, 1), size=(1, 30), u=(0, 6), spread=(0.0, 8.0), g_decades=0.0),
+       lam_decades=arrays((12,), -6.0, 6.0))
+def test_step_norm_falls_as_damping_grows(problem, lam_decades):
+    dense, u, g = problem
     ab = band.dense_to_band(dense, u)
-    g = rng.standard_normal((1, size))
-    lams = np.sort(10.0 ** rng.uniform(-6, 6, 12))
+    lams = np.sort(10.0**lam_decades)
     norms = [np.linalg.norm(band.solve(ab, g, damping=float(lam))) for lam in lams]
     assert all(a >= b * (1 - 1e-12) for a, b in zip(norms, norms[1:]))
     # and the trust-region damping grows as the radius shrinks
@@ -117,14 +132,19 @@ def test_step_norm_falls_as_damping_grows(seed, size, u, spread):
     assert all(a <= b for a, b in zip(damping, damping[1:]))
 
 
+@st.composite
+def low_rank_factors(draw, size: int):
+    """A [N, r] factor, r in 1..4, of magnitude 10^−2..10^3."""
+    return draw(arrays((size, draw(st.integers(1, 4))))) * 10.0 ** draw(st.floats(-2.0, 3.0))
+
+
 @SETTINGS
-@given(seed=seeds, size=st.integers(2, 30), u=st.integers(0, 6), rank=st.integers(1, 4), radius_decades=st.floats(-3, 3))
-def test_low_rank_curvature_enters_by_woodbury(seed, size, u, rank, radius_decades):
-    rng = np.random.default_rng(seed)
-    u = min(u, size - 1)
-    dense = random_psd_band(rng, 1, size, u, 6.0)
-    low = rng.standard_normal((size, rank)) * 10.0 ** rng.uniform(-2, 3)
-    g = rng.standard_normal((1, size))
+@given(problem=problems(bsz=(1, 1), size=(2, 30), u=(0, 6), spread=(6.0, 6.0), g_decades=0.0), data=st.data(),
+       radius_decades=st.floats(-3, 3))
+def test_low_rank_curvature_enters_by_woodbury(problem, data, radius_decades):
+    dense, u, g = problem
+    size = g.shape[1]
+    low = data.draw(low_rank_factors(size))
     radius = 10.0**radius_decades * np.linalg.norm(g) / 10
     out = trust_region_steps(band.dense_to_band(dense, u), g, radius, low_rank=[low])
     a = dense[0] + low @ low.T
@@ -132,7 +152,11 @@ def test_low_rank_curvature_enters_by_woodbury(seed, size, u, rank, radius_decad
     # docstring); a near-singular H made definite only by the low-rank part is outside its contract
     assume(np.linalg.cond(dense[0] + out.damping[0] * np.eye(size)) < 1e12)
     ref = dense_step(a, g[0], out.damping[0])
-    assert np.linalg.norm(out.steps[0] - ref) <= 1e-7 * np.linalg.norm(ref)
+    # 1e-7, or the forward error bound of a backward-stable solve, cond(A + λI)·ε, where that is larger: neither
+    # the dense reference nor the band path is more accurate than that (hypothesis found cond(H + λI) = 6e10,
+    # cond(A + λI) = 4e11 with a low-rank part 10⁶ times H, and the two 9e-7 apart)
+    tol = max(1e-7, np.finfo(float).eps * np.linalg.cond(a + out.damping[0] * np.eye(size)))
+    assert np.linalg.norm(out.steps[0] - ref) <= tol * np.linalg.norm(ref)
     assert np.linalg.norm(out.steps[0]) <= radius * (1 + 1e-9)
     np.testing.assert_allclose(out.curvature[0], out.steps[0] @ a @ out.steps[0], rtol=1e-6)  # H spans 6 decades
 
@@ -179,11 +203,14 @@ def ur10() -> bandprec.Robot:
     return bandprec.model.robots.ur10()
 
 
-def _batch(seed: int, bsz: int, T: int, fast: bool):
-    rng = np.random.default_rng(seed)
-    qs, starts = zip(*(make_trajectory(rng, T, fast) for _ in range(bsz)))
-    task = rng.normal(0.0, 50.0, (bsz, T, D))  # a task gradient as large as a position term's
-    return np.stack(qs), np.stack(starts), task
+@st.composite
+def batches(draw, bsz: int | tuple[int, int], T: tuple[int, int]):
+    """(q [B, T, D], q_start [B, 2, D], a task gradient [B, T, D] as large as a position term's (±150)), all
+    samples fast (limits active) or all slow."""
+    bsz = bsz if isinstance(bsz, int) else draw(st.integers(*bsz))
+    T = draw(st.integers(*T))
+    q, q_start = draw(ur10_motions(bsz, T, draw(st.booleans())))
+    return q, q_start, draw(arrays((bsz, T, D), -150.0, 150.0))
 
 
 def _gradient(layer, q, q_start, task, weights=(1.0, 1.0, 5.0), mean=False):
@@ -199,29 +226,40 @@ def _layer(**kw) -> bandprec.DynamicsLayer:
     return bandprec.DynamicsLayer(ur10(), dt=DT, **kw)
 
 
+def _wakes_a_limit(q: np.ndarray, q_start: np.ndarray, step: np.ndarray) -> bool:
+    """Whether a limit row inactive at q is active at q − step: the kink the layer's step check looks for."""
+    now, ahead = ResidualContext(ur10(), DT, q, q_start), ResidualContext(ur10(), DT, q - step, q_start)
+    limits = [t for t in bandprec.default_residuals() if t.name != "torque"]
+    return any(np.any((t.residual(now) == 0.0) & (t.residual(ahead) != 0.0)) for t in limits)
+
+
 @settings(max_examples=8, deadline=None)
-@given(seed=seeds, T=st.integers(3, 30), fast=st.booleans(), radius=st.sampled_from([1e-3, 0.03, 0.3]))
-def test_layer_steps_respect_the_region(seed, T, fast, radius):
-    q, q_start, task = _batch(seed, 3, T, fast)
+@given(batch=batches(3, (3, 30)), radius=st.sampled_from([1e-3, 0.03, 0.3]))
+def test_layer_steps_respect_the_region(batch, radius):
+    q, q_start, task = batch
+    T = q.shape[1]
     grad = _gradient(_layer(trust_region=bandprec.TrustRegion(radius=radius, adaptive=False)), q, q_start, task)
     assert np.all(np.linalg.norm(grad.reshape(3, -1), axis=1) <= radius * np.sqrt(T) * (1 + 1e-9))
 
 
 @settings(max_examples=8, deadline=None)
-@given(seed=seeds, T=st.integers(3, 20), fast=st.booleans())
-def test_layer_with_a_wide_region_is_the_plain_preconditioned_gradient(seed, T, fast):
-    q, q_start, task = _batch(seed, 2, T, fast)
+@given(batch=batches(2, (3, 20)))
+def test_layer_with_a_wide_region_is_the_plain_preconditioned_gradient(batch):
+    q, q_start, task = batch
     task = task * 1e-3  # small enough that the plain steps are sane
     wide = _gradient(_layer(trust_region=bandprec.TrustRegion(radius=1e6, adaptive=False), damping=0.5), q, q_start, task)
     plain = _gradient(_layer(trust_region=None, damping=0.5), q, q_start, task)
+    # a plain step that crosses into a limit is checked (test_a_step_that_would_cross_a_velocity_limit_unseen_...):
+    # outside this property; hypothesis finds such steps with task gradients of one sign over many knots
+    assume(not _wakes_a_limit(q, q_start, plain))
     np.testing.assert_allclose(wide, plain, rtol=1e-9, atol=1e-12)
 
 
 @settings(max_examples=6, deadline=None)
-@given(seed=seeds, T=st.integers(3, 20), fast=st.booleans(), others=st.integers(1, 4), mean=st.booleans())
-def test_layer_steps_are_per_sample_and_batch_size_invariant(seed, T, fast, others, mean):
+@given(batch=batches((2, 5), (3, 20)), mean=st.booleans())
+def test_layer_steps_are_per_sample_and_batch_size_invariant(batch, mean):
     """Sample 0's step does not depend on the samples beside it, nor on a batch mean's 1/B."""
-    q, q_start, task = _batch(seed, 1 + others, T, fast)
+    q, q_start, task = batch
     alone = _gradient(_layer(), q[:1], q_start[:1], task[:1])
     together = _gradient(_layer(), q, q_start, task, mean=mean)
     np.testing.assert_allclose(together[0], alone[0], rtol=1e-9, atol=1e-12)
