@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from _strategies import arrays
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -44,17 +45,25 @@ def assert_close(got: np.ndarray, want: np.ndarray) -> None:
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * scale)
 
 
+@st.composite
+def states(draw, dof: int):
+    """(q, v, a) [n, D] each, n in 1..40, entries in ±3 times a scale of 0.1, 1 or 10 (one array drawn), and
+    the coefficients [3, 3] of a torque Jacobian at the scales of 1, 1/Δt, 1/Δt²."""
+    n, scale = draw(st.integers(1, 40)), draw(st.sampled_from([0.1, 1, 10]))
+    q, v, a = scale * draw(arrays((3, n, dof)))
+    return q, v, a, draw(arrays((3, 3))) * [[1.0], [1e2], [1e4]]
+
+
 @pytest.mark.parametrize("name", sorted(ROBOTS))
 @settings(max_examples=25, deadline=None)
-@given(n=st.integers(1, 40), threads=st.integers(1, 4), seed=st.integers(0, 2**32 - 1), scale=st.sampled_from([0.1, 1, 10]))
-def test_compiled_matches_python(name, n, threads, seed, scale):
+@given(data=st.data(), threads=st.integers(1, 4))
+def test_compiled_matches_python(name, data, threads):
     robot = ROBOTS[name]
-    rng = np.random.default_rng(seed)
-    q, v, a = (scale * rng.standard_normal((n, robot.dof)) for _ in range(3))
+    q, v, a, coef = data.draw(states(robot.dof))
+    n = len(q)
     with pytest.MonkeyPatch.context() as mp:
         tau = both_paths(mp, robot, lambda: dynamics.torque(robot, q, v, a, threads=threads))
         der = both_paths(mp, robot, lambda: dynamics.torque_derivatives(robot, q, v, a, threads=threads))
-        coef = rng.standard_normal((3, 3)) * [[1.0], [1e2], [1e4]]  # the scales of 1, 1/Δt, 1/Δt²
         jac = both_paths(mp, robot, lambda: dynamics.torque_jacobian(robot, q, v, a, coef, threads=threads))
     assert tau[0].shape == (n, robot.dof) and der[0].shape == (n, 3, robot.dof, robot.dof)
     assert jac[0].shape == (n, robot.dof, 3, robot.dof)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _strategies import arrays
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -26,15 +27,22 @@ def assert_close(got: torch.Tensor, want: torch.Tensor) -> None:
     np.testing.assert_allclose(got.detach().numpy(), want.detach().numpy(), rtol=0, atol=1e-12 * scale)
 
 
-def outputs_and_grads(kin: Kinematics, frame: str, q: torch.Tensor, qdot: torch.Tensor, seed: int) -> list[torch.Tensor]:
-    """Placement, Jacobian, velocity and the gradients w.r.t. q and q̇ of random upstream gradients on them."""
+def outputs_and_grads(
+    kin: Kinematics, frame: str, q: torch.Tensor, qdot: torch.Tensor, upstream: int | np.ndarray
+) -> list[torch.Tensor]:
+    """Placement, Jacobian, velocity and the gradients w.r.t. q and q̇ of upstream gradients on them: random
+    from a seed, or given, ``[..., 18]`` (p, R, v and ω flattened in that order)."""
     q, qdot = q.clone().requires_grad_(), qdot.clone().requires_grad_()
     p, R = kin.placement(q, frame)
     v, w = kin.velocity(q, qdot, frame)
     with torch.no_grad():
         J = kin.jacobian(q, frame)
-    gen = torch.Generator().manual_seed(seed)
-    ups = [torch.randn(x.shape, generator=gen, dtype=torch.float64) for x in (p, R, v, w)]
+    if isinstance(upstream, int):
+        gen = torch.Generator().manual_seed(upstream)
+        ups = [torch.randn(x.shape, generator=gen, dtype=torch.float64) for x in (p, R, v, w)]
+    else:
+        parts = np.split(upstream, [3, 12, 15], axis=-1)
+        ups = [torch.tensor(u.reshape(x.shape)) for u, x in zip(parts, (p, R, v, w))]
     total = sum((x * u).sum() for x, u in zip((p, R, v, w), ups))
     gq, gqdot = torch.autograd.grad(total, (q, qdot), allow_unused=True, materialize_grads=True)  # base_link: fixed
     return [p, R, J, v, w, gq, gqdot]
@@ -71,20 +79,25 @@ def test_the_compiled_path_is_taken_by_default():
         assert "_VelocityBackward" in backward_nodes(v)
 
 
+@st.composite
+def states(draw, dof: int):
+    """(q, q̇) [*shape, D] in ±3 times a scale of 0.1, 1 or 3, and upstream gradients [*shape, 18] in ±3, for a
+    batch shape of one or two dimensions of 1..5 (one array drawn)."""
+    shape = draw(st.lists(st.integers(1, 5), min_size=1, max_size=2))
+    scale = draw(st.sampled_from([0.1, 1.0, 3.0]))
+    raw = draw(arrays((*shape, 2 * dof + 18)))
+    return torch.tensor(scale * raw[..., :dof]), torch.tensor(scale * raw[..., dof : 2 * dof]), raw[..., 2 * dof :]
+
+
 @pytest.mark.parametrize("name", sorted(ROBOTS))
 @settings(max_examples=20, deadline=None)
-@given(
-    shape=st.lists(st.integers(1, 5), min_size=1, max_size=2), seed=st.integers(0, 2**32 - 1),
-    scale=st.sampled_from([0.1, 1.0, 3.0]), frame=st.integers(0, 3), threads=st.integers(1, 3),
-)
-def test_compiled_matches_torch(name, shape, seed, scale, frame, threads):
+@given(data=st.data(), frame=st.integers(0, 3), threads=st.integers(1, 3))
+def test_compiled_matches_torch(name, data, frame, threads):
     kin = Kinematics(ROBOTS[name], threads=threads)
     frame_name = FRAMES[name][frame % len(FRAMES[name])]
-    gen = torch.Generator().manual_seed(seed)
-    q = scale * torch.randn(*shape, kin.dof, generator=gen, dtype=torch.float64)
-    qdot = scale * torch.randn(*shape, kin.dof, generator=gen, dtype=torch.float64)
+    q, qdot, upstream = data.draw(states(kin.dof))
     with pytest.MonkeyPatch.context() as mp:
-        compiled, reference = both_paths(mp, lambda: outputs_and_grads(kin, frame_name, q, qdot, seed))
+        compiled, reference = both_paths(mp, lambda: outputs_and_grads(kin, frame_name, q, qdot, upstream))
     for got, want in zip(compiled, reference):
         assert_close(got, want)
 
@@ -201,14 +214,16 @@ def test_bad_arguments_are_named():
 
 @pytest.mark.parametrize("name", sorted(ROBOTS))
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 4))
-def test_several_frames_at_once(name, seed, n):
+@given(n=st.integers(1, 4), data=st.data())
+def test_several_frames_at_once(name, n, data):
     """``placements`` of several frames equals their ``placement`` one by one, with gradients, on both paths."""
     kin = KINEMATICS[name]
     frames = list(dict.fromkeys(FRAMES[name] + [kin.frame_names[1], kin.frame_names[-1]]))
-    rng = np.random.default_rng(seed)
-    q0 = rng.uniform(-2, 2, (n, 3, kin.dof))
-    upstream_p, upstream_r = rng.standard_normal((n, 3, len(frames), 3)), rng.standard_normal((n, 3, len(frames), 3, 3))
+    f = len(frames)
+    raw = data.draw(arrays((n, 3, kin.dof + 12 * f)))  # q in ±2, then the upstream gradients of p and R in ±3
+    q0 = raw[..., : kin.dof] * (2.0 / 3.0)
+    upstream_p = raw[..., kin.dof : kin.dof + 3 * f].reshape(n, 3, f, 3)
+    upstream_r = raw[..., kin.dof + 3 * f :].reshape(n, 3, f, 3, 3)
     out = {}
     for path in ("compiled", "python"):
         with pytest.MonkeyPatch.context() as mp:
