@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _strategies import arrays
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -48,14 +49,27 @@ def _case(seed: int, name: str, bsz: int, knots: int):
     return q, q_start, {"t": t, "x": rng.normal(size=(bsz, 3))}
 
 
+@st.composite
+def cases(draw, bsz: int, knots: tuple[int, int]):
+    """(robot name, q [B, T, D] in ±2, a start at rest [B, 2, D] in ±2, data: t in [−0.01, (T + 2) Δt] (before
+    the start and after the end too) and x [B, 3] in ±3). Two arrays are drawn: the knots, and t with x."""
+    name, knots = draw(st.sampled_from(["ur10", "panda"])), draw(st.integers(*knots))
+    raw = draw(arrays((bsz, knots + 1, robot(name).dof), -2.0, 2.0))
+    tx = draw(arrays((bsz, 4), -1.0, 1.0))
+    lo, hi = -0.01, (knots + 2) * DT
+    t = lo + (hi - lo) * 0.5 * (tx[:, 0] + 1.0)
+    return name, raw[:, 1:], np.repeat(raw[:, :1], 2, axis=1), {"t": t, "x": 3.0 * tx[:, 1:]}
+
+
 def _residual(term, name, q, q_start, data):
     return term.residual(ResidualContext(robot(name), DT, q, q_start, data=data))
 
 
 @SETTINGS
-@given(seed=st.integers(0, 2**31), name=st.sampled_from(["ur10", "panda"]), knots=st.integers(2, 8))
-def test_jacobians_equal_central_differences(seed, name, knots):
-    q, q_start, data = _case(seed, name, 2, knots)
+@given(cases(2, (2, 8)))
+def test_jacobians_equal_central_differences(case):
+    name, q, q_start, data = case
+    knots = q.shape[1]
     for term in _terms(FRAMES[name]):
         ctx = ResidualContext(robot(name), DT, q, q_start, data=data)
         free, _ = stencil.fold_boundary(term.jacobian(ctx), term.offsets)
@@ -76,10 +90,11 @@ def test_jacobians_equal_central_differences(seed, name, knots):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 2**31), name=st.sampled_from(["ur10", "panda"]), knots=st.integers(2, 10))
-def test_residuals_equal_the_torch_kinematics(seed, name, knots):
+@given(cases(3, (2, 10)))
+def test_residuals_equal_the_torch_kinematics(case):
     """The terms equal eqs. 16–18 computed with bandprec.Kinematics at q(t) (eq. 4) and q̇(t) (eq. 5)."""
-    q, q_start, data = _case(seed, name, 3, knots)
+    name, q, q_start, data = case
+    knots = q.shape[1]
     kin = bandprec.Kinematics(robot(name))
     frame = FRAMES[name]
     k, frac = time_knots(data["t"], DT, knots)
@@ -128,7 +143,11 @@ def test_curvature_only_term_changes_h_but_not_the_gradient_or_the_loss():
         layer = bandprec.DynamicsLayer(robot("ur10"), dt=DT, trust_region=None, **kw)
         qt = torch.tensor(q, requires_grad=True)
         q_out, losses = layer(qt, torch.tensor(q_start), data=data)
-        assert "twin" not in losses or float(losses["twin"].detach().abs().sum()) == 0.0
+        if "residuals" in kw:  # the twin has a loss output, one per sample, and it is exactly 0
+            assert "twin" in losses and losses["twin"].shape == (2,)
+            np.testing.assert_array_equal(losses["twin"].detach().numpy(), 0.0)
+        else:
+            assert "twin" not in losses
         total = sum(losses.values()) + 7.0 * losses.get("twin", 0.0) + (q_out**2).sum()
         total.sum().backward()
         return qt.grad.numpy(), layer
