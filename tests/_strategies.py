@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-from _trajectories import VEL_MAX, D, integrate
+from _trajectories import DT, VEL_MAX, D
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -77,19 +77,26 @@ def banded_factors(draw, bsz: int, rows: int, size: int, half: int, wrap: bool =
 
 @st.composite
 def ur10_motions(draw, bsz: int, T: int, fast: bool | list[bool]):
-    """q [B, T, D] and q_start [B, 2, D] of smooth UR10 motions from anywhere in [−π, π]⁶: the start velocity
-    and the accelerations are drawn, the knots integrate them (tests/_trajectories.integrate).
+    """q [B, T, D] and q_start [B, 2, D] of smooth UR10 motions from anywhere in [−π, π]⁶: a start velocity
+    and accelerations are drawn, the velocities integrate them and the knots the velocities.
 
-    fast: velocities up to 1.3 q̇* and accelerations up to ±450 rad/s² (the limits are active);
-    slow: 1 % of q̇* and ±1.5 rad/s² (every limit inactive). The bounds are 3σ of the normal draws of
-    _trajectories.make_trajectory. ``fast`` may be one flag per sample. One array is drawn for the batch.
+    The envelope is that of _trajectories.make_trajectory's random walk (accelerations normal with
+    σ = 150 rad/s² fast, 0.5 slow): fast starts at up to 1.3 q̇*, accelerations are bounded by 3σ and the
+    velocity by the start's bound plus 3σ√T·Δt, the walk's 3σ (so that accelerations of one sign over
+    many knots, which hypothesis draws readily, do not leave the envelope); slow starts at up to 1 % of q̇*,
+    with accelerations and the velocity bounded by σ, σ√T·Δt, so that every limit stays inactive, also at
+    the stop at the end (a_T = −v_{T−1}/Δt). ``fast`` may be one flag per sample. One array is drawn for
+    the batch.
     """
     flags = [fast] * bsz if isinstance(fast, bool) else list(fast)
     raw = draw(arrays((bsz, T + 2, D), -1.0, 1.0))
     qs, starts = [], []
     for b, f in enumerate(flags):
-        frac, acc = (1.3, 450.0) if f else (0.01, 1.5)
-        q, q_start = integrate(np.pi * raw[b, 0], frac * VEL_MAX * raw[b, 1], acc * raw[b, 2:])
-        qs.append(q)
-        starts.append(q_start)
+        frac, sigma, k = (1.3, 150.0, 3.0) if f else (0.01, 0.5, 1.0)
+        v0 = frac * VEL_MAX * raw[b, 1]
+        bound = frac * VEL_MAX + k * sigma * np.sqrt(T) * DT
+        velocity = np.clip(v0 + DT * np.cumsum(k * sigma * raw[b, 2:], axis=0), -bound, bound)
+        q0 = np.pi * raw[b, 0]
+        qs.append(q0 + DT * np.cumsum(velocity, axis=0))
+        starts.append(np.stack([q0 - v0 * DT, q0]))
     return np.stack(qs), np.stack(starts)

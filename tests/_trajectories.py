@@ -30,11 +30,6 @@ def make_trajectory(rng: np.random.Generator, T: int, fast: bool) -> tuple[np.nd
     else:
         v = rng.uniform(-0.01, 0.01, D) * VEL_MAX
         acc = rng.normal(0.0, 0.5, (T, D))
-    return integrate(q0, v, acc)
-
-
-def integrate(q0: np.ndarray, v: np.ndarray, acc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """q [T, D] and q_start [2, D] of a motion from q0 at velocity v with accelerations acc [T, D]."""
     q_start = np.stack([q0 - v * DT, q0])
     q = q0 + np.cumsum(DT * (v + DT * np.cumsum(acc, axis=0)), axis=0)
     return q, q_start

@@ -13,6 +13,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import torch
+from _strategies import arrays, ur10_motions
 from _trajectories import ARMATURE, DT, NAMES, TAU_MAX, VEL_MAX, D, central_fd, make_trajectory, ref_clip, ref_model
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
@@ -84,14 +85,7 @@ def limits_state(q: np.ndarray, q_start: np.ndarray) -> tuple[bool, bool]:
 
 
 def trajectories(draw, fast: bool, batch: int, T: int, margin: float):
-    seed = draw(st.integers(0, 2**32 - 1))
-    rng = np.random.default_rng(seed)
-    qs, starts = [], []
-    for _ in range(batch):
-        q, s = make_trajectory(rng, T, fast)
-        qs.append(q)
-        starts.append(s)
-    q, q_start = np.stack(qs), np.stack(starts)
+    q, q_start = draw(ur10_motions(batch, T, fast))
     assume(all(kink_margin(q[b], q_start[b]) > margin for b in range(batch)))
     for b in range(batch):
         tau_on, vel_on = limits_state(q[b], q_start[b])
@@ -359,14 +353,20 @@ def test_clip_derivative_is_zero_at_the_kink():
     np.testing.assert_allclose(bandprec.residuals.clip(np.array([1.5]), 0.9), ref_clip(np.array([1.5]), 0.9))
 
 
+@st.composite
+def rest_starts(draw):
+    """q [1, T, D] and a start at rest [1, 2, D], T in 2..12, every knot anywhere in ±2 (one array drawn)."""
+    raw = draw(arrays((1, draw(st.integers(2, 12)) + 1, D), -2.0, 2.0))
+    return raw[:, 1:], np.repeat(raw[:, :1], 2, axis=1)
+
+
 @settings(max_examples=10, deadline=None)
-@given(seed=st.integers(0, 2**31), T=st.integers(2, 12), knots=st.integers(1, 15))
-def test_terminal_braking_is_the_last_velocities_and_its_gradient_is_exact(seed, T, knots):
+@given(motion=rest_starts(), knots=st.integers(1, 15))
+def test_terminal_braking_is_the_last_velocities_and_its_gradient_is_exact(motion, knots):
     """r_t = v_t/q̇* on the last ``knots`` velocity knots (v_T ≡ 0 adds nothing); the layer's plain gradient of its
     loss equals central finite differences."""
-    rng = np.random.default_rng(seed)
-    q = rng.uniform(-2, 2, (1, T, D))
-    q_start = np.repeat(rng.uniform(-2, 2, (1, 1, D)), 2, axis=1)
+    q, q_start = motion
+    T = q.shape[1]
     term = bandprec.TerminalBraking(knots=knots)
     r = term.residual(ResidualContext(robot(), DT, q, q_start))
     v = (extended(q[0], q_start[0])[2:] - extended(q[0], q_start[0])[1:-1]) / DT  # v_0..v_T (knots 0..T+1)
