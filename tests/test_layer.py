@@ -16,6 +16,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import torch
+from _strategies import arrays, ur10_motions
 from _trajectories import ARMATURE, DT, NAMES, TAU_MAX, VEL_MAX, D, central_fd, make_trajectory, ref_clip, ref_model
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
@@ -136,6 +137,13 @@ class Reference:
             g += w * self.free_jac(k).T @ self.res[k].reshape(-1)
         return g.reshape(self.T, D)
 
+    def gradient_scale(self, weights: dict[str, float], task: np.ndarray) -> float:
+        """‖|task| + Σ_k w_k |J_k|ᵀ|r_k|‖: the size of the terms that ``plain_gradient`` sums, before they cancel."""
+        g = np.abs(task.reshape(-1))
+        for k, w in weights.items():
+            g = g + w * np.abs(self.free_jac(k)).T @ np.abs(self.res[k].reshape(-1))
+        return float(np.linalg.norm(g))
+
     def hessian(self, weights: dict[str, float]) -> np.ndarray:
         h = np.zeros((self.T * D, self.T * D))
         for k, w in weights.items():
@@ -171,11 +179,10 @@ def batches(draw, max_batch=3, min_T=3, max_T=10, margin=1e-6, jerk=False):
     """(q [B,T,D], q_start [B,2,D], references, fast flags)."""
     bsz = draw(st.integers(1, max_batch))
     T = draw(st.integers(min_T, max_T))
-    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     flags = [draw(st.booleans()) for _ in range(bsz)]
+    motions = draw(ur10_motions(bsz, T, flags))
     qs, starts, refs = [], [], []
-    for fast in flags:
-        q, s = make_trajectory(rng, T, fast)
+    for q, s, fast in zip(*motions, flags):
         ref = Reference(q, s, jerk=jerk)
         assume(ref.kink_margin() > margin)
         active = (ref.res["torque_limit"] > 0).any(), (ref.res["velocity_limit"] > 0).any()
@@ -222,6 +229,13 @@ def layer_gradient(layer, q, q_start, weights, task_c, task_lin, *, mean=False, 
 
 def task_terms(rng, shape):
     return rng.uniform(0.0, 50.0, shape), rng.normal(0.0, 20.0, shape)
+
+
+@st.composite
+def drawn_task_terms(draw, shape):
+    """(c in [0, 50], lin in ±60) of the task loss Σ (c q² + lin q): one array drawn for both."""
+    raw = draw(arrays((2, *shape), -1.0, 1.0))
+    return 25.0 * (raw[0] + 1.0), 60.0 * raw[1]
 
 
 def _layer(**kw):
@@ -273,8 +287,7 @@ def test_preconditioned_gradient_equals_dense_reference(data, damping):
     q, q_start, refs, flags = data.draw(batches())
     bsz, T, _ = q.shape
     weights = data.draw(weight_sets(bsz))
-    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
-    c, lin = task_terms(rng, q.shape)
+    c, lin = data.draw(drawn_task_terms(q.shape))
     layer = _layer(damping=damping)
     grad, _ = layer_gradient(layer, q, q_start, weights, c, lin)
     for b in range(bsz):
@@ -306,12 +319,15 @@ def test_dense_reference_sees_active_limits():
 def test_plain_gradient_without_preconditioning(data):
     q, q_start, refs, _ = data.draw(batches())
     weights = data.draw(weight_sets(q.shape[0]))
-    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
-    c, lin = task_terms(rng, q.shape)
+    c, lin = data.draw(drawn_task_terms(q.shape))
     grad, _ = layer_gradient(_layer(precondition=False), q, q_start, weights, c, lin)
     for b in range(q.shape[0]):
-        expected = refs[b].plain_gradient(weights[b], 2 * c[b] * q[b] + lin[b])
-        assert rel_err(grad[b], expected) < 1e-10
+        task = 2 * c[b] * q[b] + lin[b]
+        expected = refs[b].plain_gradient(weights[b], task)
+        # 1e-10 of the gradient, with a floor of 1e-13 of the terms it sums: at rest (hypothesis draws q ≡ 0) the
+        # terms, of order τ/Δt², cancel to a gradient 10⁻⁷ of their size, and both sums round at the terms' scale
+        floor = 1e-13 * refs[b].gradient_scale(weights[b], task)
+        assert np.linalg.norm(grad[b] - expected) <= 1e-10 * np.linalg.norm(expected) + floor, rel_err(grad[b], expected)
 
 
 def test_plain_gradient_equals_finite_differences_of_total_loss():
@@ -338,11 +354,10 @@ def test_batch_independence(data, damping):
     q, q_start, refs, _ = data.draw(batches(max_batch=4, max_T=8))
     bsz = q.shape[0]
     weights = data.draw(weight_sets(bsz))
-    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
-    c, lin = task_terms(rng, q.shape)
+    c, lin = data.draw(drawn_task_terms(q.shape))
     layer = _layer(damping=damping)
     together, _ = layer_gradient(layer, q, q_start, weights, c, lin)
-    perm = rng.permutation(bsz)
+    perm = np.array(data.draw(st.permutations(range(bsz))))
     permuted, _ = layer_gradient(layer, q[perm], q_start[perm], [weights[i] for i in perm], c[perm], lin[perm])
     for b in range(bsz):
         alone, _ = layer_gradient(layer, q[b : b + 1], q_start[b : b + 1], [weights[b]], c[b : b + 1], lin[b : b + 1])
@@ -377,8 +392,7 @@ def test_batch_independence_with_other_samples_around():
 def test_batch_mean_equals_batch_sum(data):
     q, q_start, refs, _ = data.draw(batches(max_batch=4, max_T=8))
     weights = data.draw(weight_sets(q.shape[0]))
-    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
-    c, lin = task_terms(rng, q.shape)
+    c, lin = data.draw(drawn_task_terms(q.shape))
     layer = _layer()
     summed, _ = layer_gradient(layer, q, q_start, weights, c, lin)
     meaned, _ = layer_gradient(layer, q, q_start, weights, c, lin, mean=True)
@@ -407,8 +421,7 @@ def test_batch_mean_with_damping_carries_the_batch_size():
 def test_scaling_weights_and_task_leaves_gradient_unchanged(data, scale):
     q, q_start, _, _ = data.draw(batches(max_batch=2, max_T=8))
     weights = data.draw(weight_sets(q.shape[0]))
-    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
-    c, lin = task_terms(rng, q.shape)
+    c, lin = data.draw(drawn_task_terms(q.shape))
     layer = _layer()
     base, _ = layer_gradient(layer, q, q_start, weights, c, lin)
     scaled_w = [{k: scale * v for k, v in wb.items()} for wb in weights]
@@ -491,9 +504,9 @@ def test_no_start_gradient_by_default():
     w = [{"torque": 1.0, "torque_limit": 1.0, "velocity_limit": 1.0}]
     c, lin = task_terms(rng, q.shape)
     grad_none, gs = layer_gradient(_layer(), q, s, w, c, lin, start=True)
-    assert gs is None or np.all(gs == 0)
+    assert gs is None  # no gradient reaches q_start at all (not even zeros), in either start form
     grad_rest, gs_rest = layer_gradient(_layer(), q, s[:, 1], w, c, lin, start=True)
-    assert gs_rest is None or np.all(gs_rest == 0)
+    assert gs_rest is None
     grad_exact, gs_exact = layer_gradient(_layer(start_gradient="exact"), q, s, w, c, lin, start=True)
     assert np.abs(gs_exact).max() > 0
     np.testing.assert_array_equal(grad_none, grad_exact)  # q's gradient does not depend on the option
@@ -542,8 +555,7 @@ def test_custom_jerk_term_in_the_preconditioner(data, damping):
     bsz = q.shape[0]
     names = NAMES + ("jerk",)
     weights = data.draw(weight_sets(bsz, names))
-    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
-    c, lin = task_terms(rng, q.shape)
+    c, lin = data.draw(drawn_task_terms(q.shape))
     layer = _layer(damping=damping, residuals=bandprec.default_residuals() + [Jerk()])
     assert layer.half_bandwidth == 4 * D - 1
     assert layer.names == list(names)
