@@ -152,10 +152,12 @@ def test_low_rank_curvature_enters_by_woodbury(problem, data, radius_decades):
     # docstring); a near-singular H made definite only by the low-rank part is outside its contract
     assume(np.linalg.cond(dense[0] + out.damping[0] * np.eye(size)) < 1e12)
     ref = dense_step(a, g[0], out.damping[0])
-    # 1e-7, or the forward error bound of a backward-stable solve, cond(A + λI)·ε, where that is larger: neither
-    # the dense reference nor the band path is more accurate than that (hypothesis found cond(H + λI) = 6e10,
-    # cond(A + λI) = 4e11 with a low-rank part 10⁶ times H, and the two 9e-7 apart)
-    tol = max(1e-7, np.finfo(float).eps * np.linalg.cond(a + out.damping[0] * np.eye(size)))
+    # 1e-7, or where it is larger the forward error bound of a backward-stable solve, cond·ε, for the matrix
+    # the band path solves through (H + λI) and the one the dense reference solves (A + λI): neither is more
+    # accurate than that. Hypothesis found cond(H + λI) = 6e10 with the two 9e-7 apart, and cond(H + λI) = 3e11
+    # (A + λI well conditioned) with the two 2e-7 apart, both inside the assumption above.
+    lam_eye = out.damping[0] * np.eye(size)
+    tol = max(1e-7, np.finfo(float).eps * max(np.linalg.cond(dense[0] + lam_eye), np.linalg.cond(a + lam_eye)))
     assert np.linalg.norm(out.steps[0] - ref) <= tol * np.linalg.norm(ref)
     assert np.linalg.norm(out.steps[0]) <= radius * (1 + 1e-9)
     np.testing.assert_allclose(out.curvature[0], out.steps[0] @ a @ out.steps[0], rtol=1e-6)  # H spans 6 decades
