@@ -4,6 +4,7 @@ option schema and recorded in config.json; help texts that tell the defaults a r
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 from hypothesis import given, settings
@@ -102,7 +103,9 @@ def test_workers_help_tells_the_recorded_default(capsys):
         in text
     if kernels.use_compiled():
         assert TrainConfig(task="x").workers == 0
-    assert "--batch-size B samples per step (default: the task's: catching 16, reaching 16)" in text
+    listed = re.search(r"--batch-size B samples per step \(default: the task's: ([^)]*)\)", text)
+    assert listed, text  # every installed task's own default (tests may have registered more tasks)
+    assert {"catching 16", "reaching 16"} <= {item.strip() for item in listed.group(1).split(",")}, listed.group(1)
     assert "reaching 0.003" in text  # --lr: the task's own default
 
 

@@ -804,13 +804,23 @@ def test_robot_not_a_urdf_file():
             bandprec.Robot.from_urdf(path, **_limits())
 
 
-@pytest.mark.parametrize("joint, nq, nv", [(pin.JointModelFreeFlyer, 7, 6), (pin.JointModelRUBZ, 2, 1)])
-def test_robot_needs_nq_equal_nv(joint, nq, nv):
+@pytest.mark.parametrize("joint, nq, nv", [(pin.JointModelFreeFlyer, 7, 6), (pin.JointModelSpherical, 4, 3)])
+def test_a_joint_of_several_coordinates_is_refused(joint, nq, nv):
     model = pin.Model()
     model.addJoint(0, joint(), pin.SE3.Identity(), "j")
     assert (model.nq, model.nv) == (nq, nv)
-    with pytest.raises(ValueError, match=rf"nq = {nq} but nv = {nv}"):
+    with pytest.raises(ValueError, match=rf"joint 'j' is a {joint.__name__} \(nq = {nq}, nv = {nv}\)"):
         bandprec.Robot(model, max_torque=[1.0] * nv, max_velocity=[1.0] * nv)
+
+
+def test_a_continuous_joint_is_an_angle():
+    """(nq, nv) = (2, 1): the angle θ of (cos θ, sin θ); tests/test_continuous_joints.py checks its dynamics."""
+    model = pin.Model()
+    model.addJoint(0, pin.JointModelRUBZ(), pin.SE3.Identity(), "j")
+    model.appendBodyToJoint(1, pin.Inertia.Random(), pin.SE3.Identity())
+    robot = bandprec.Robot(model, max_torque=[1.0], max_velocity=[1.0])
+    assert robot.dof == 1 and robot.model.nq == 1 and robot.continuous_joints == ("j",)
+    np.testing.assert_allclose(robot.configuration(np.array([0.5])), [np.cos(0.5), np.sin(0.5)])
 
 
 def test_robot_from_urdf_loads_the_ur10():

@@ -86,9 +86,12 @@ def _load() -> None:
 
 
 def __getattr__(name: str) -> Any:
-    if name in __all__:
+    """A name not loaded yet: load the whole API (as an eager ``import bandprec`` would have), then look again."""
+    if not globals().get("_loaded"):
+        globals()["_loaded"] = True
         _load()
-        return globals()[name]
+        if name in globals():
+            return globals()[name]
     raise AttributeError(f"module 'bandprec' has no attribute {name!r}")
 
 
