@@ -134,3 +134,13 @@ def test_old_module_names_still_import_with_a_deprecation_warning(package):
         assert module is importlib.import_module(new)
         assert module.__spec__.name == new  # the alias leaves the module's own spec alone
         assert any(issubclass(w.category, DeprecationWarning) and new in str(w.message) for w in caught), old
+
+
+def test_every_public_name_loads_and_nothing_else_is_public():
+    """``bandprec.__all__`` and the lazily loaded homes (bandprec._api) name the same things."""
+    import bandprec
+    from bandprec import _api
+
+    assert all(hasattr(bandprec, name) for name in bandprec.__all__)
+    public = {name for name in vars(_api) if not name.startswith("_") and name != "annotations"}
+    assert public == set(bandprec.__all__)

@@ -1,4 +1,7 @@
-"""The public API's homes: what ``bandprec/__init__.py`` loads on the first use of any public name (PEP 562)."""
+"""The public API's homes: what ``bandprec/__init__.py`` loads on the first use of any public name (PEP 562).
+
+Its ``__all__`` is the package's; this module only imports the names from where they live.
+"""
 
 from __future__ import annotations
 
@@ -25,55 +28,3 @@ from bandprec.tasks import metrics, schedule
 from bandprec.tasks.registry import available_tasks, load_task, register_task
 from bandprec.tasks.schedule import Schedule
 from bandprec.tasks.task import Task, Trajectory
-
-__all__ = [
-    "BandprecError",
-    "CheckpointError",
-    "ConfigError",
-    "CorruptFileError",
-    "DivergenceError",
-    "DynamicsLayer",
-    "FrameAxis",
-    "FramePosition",
-    "FrameVelocity",
-    "Kinematics",
-    "NotPositiveDefiniteError",
-    "Residual",
-    "ResidualContext",
-    "Robot",
-    "RowScaled",
-    "Schedule",
-    "Solution",
-    "StartGradient",
-    "StepMemory",
-    "Task",
-    "TerminalBraking",
-    "TorqueEffort",
-    "TorqueLimit",
-    "Trajectory",
-    "TrustRegion",
-    "VelocityLimit",
-    "WriteError",
-    "available_tasks",
-    "band",
-    "default_residuals",
-    "dynamics",
-    "errors",
-    "keep_freed_memory",
-    "kernels",
-    "layer",
-    "linalg",
-    "load_task",
-    "memory",
-    "metrics",
-    "model",
-    "register_task",
-    "residuals",
-    "robots",
-    "schedule",
-    "solve",
-    "stencil",
-    "tasks",
-    "training",
-    "workers",
-]
