@@ -144,3 +144,10 @@ def test_every_public_name_loads_and_nothing_else_is_public():
     assert all(hasattr(bandprec, name) for name in bandprec.__all__)
     public = {name for name in vars(_api) if not name.startswith("_") and name != "annotations"}
     assert public == set(bandprec.__all__)
+
+
+def test_the_readme_map_names_every_module():
+    readme = (ROOT / "README.md").read_text()
+    layout = readme[readme.index("## Layout") :]
+    unnamed = [str(p.relative_to(ROOT)) for p in _modules().values() if p.name != "__init__.py" and p.name not in layout]
+    assert not unnamed
