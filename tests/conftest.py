@@ -22,6 +22,14 @@ settings.register_profile("fuzz", max_examples=40, stateful_step_count=6, deadli
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """The test process keeps freed memory as the ``bandprec`` command does (an explicit call, as a user's program
+    makes it: importing bandprec no longer does; docs/layer.md, "Memory"): its backwards run ≈ 1.5 × faster."""
+    from bandprec._native.memory import keep_freed_memory  # noqa: PLC0415 (light: no torch)
+
+    keep_freed_memory()
+
+
 @pytest.fixture(scope="module", params=["compiled", "python"])
 def kernel_path(request: pytest.FixtureRequest) -> Iterator[str]:
     """Every test of a module that uses it (``pytestmark = pytest.mark.usefixtures("kernel_path")``) runs on
