@@ -62,6 +62,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from bandprec.training.config import TrainConfig, load_config, resolve_config
     from bandprec.training.distributed import process_group, rank_environment
     from bandprec.training.launch import launch, launched
+    from bandprec.training.resume import other_task
     from bandprec.training.rundir import RunDir, read_run_config
     from bandprec.training.train import train
 
@@ -90,9 +91,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         data["precondition"] = False
     if args.resume and RunDir(run_dir).config.is_file() and config_file is None:
         saved, _changes = read_run_config(run_dir)  # the run's config; the flags change it (checked by train)
-        if saved.get("task") != args.task:
-            raise CommandError(f"{run_dir} holds a run of task {str(saved.get('task'))[:80]!r}, not {args.task!r}: "
-                               f"resume it as that task, or train {args.task!r} into another --out")
+        if (problem := other_task(run_dir, saved, args.task)) is not None:  # before its options meet this task's
+            raise CommandError(problem)
         data = {**saved, **{k: v for k, v in data.items() if k != "task"}}
     if args.option:  # -o KEY=VALUE: typed and checked against the task's options (recorded in config.json)
         from bandprec.cli_options import task_options

@@ -17,7 +17,7 @@ from bandprec.training.rundir import CONFIG, RunDir, _RunConfig, load_checkpoint
 from bandprec.training.runlock import RunLock
 from bandprec.training.runlog import read_log
 
-__all__ = ["RESUME_MAY_CHANGE", "prepare_run_dir", "resume_changes"]
+__all__ = ["RESUME_MAY_CHANGE", "other_task", "prepare_run_dir", "resume_changes"]
 
 #: The config fields a resume may change (each change is recorded under ``changes`` in ``config.json``);
 #: any other difference would make another experiment.
@@ -29,16 +29,21 @@ def show(value: Any) -> str:
     return json.dumps(value)
 
 
+def other_task(run_dir: Path | str, saved: dict[str, Any], task: str) -> str | None:
+    """Why ``task`` cannot resume the run whose saved config is ``saved`` (another task's run), or None."""
+    if saved.get("task") == task:
+        return None
+    return (f"{run_dir} holds a run of task {str(saved.get('task'))[:80]!r}, not {task!r}: resume it as that task, "
+            f"or train {task!r} into another --out")
+
+
 def _check_resume(run_dir: Path, config: TrainConfig, task: Task) -> _RunConfig:
     """Check that ``config`` may resume the run in ``run_dir``; returns the run's config and its changes."""
     if not RunDir(run_dir).config.is_file():
         raise CheckpointError(f"{run_dir} holds no run to resume (no {CONFIG})")
     saved, history = read_run_config(run_dir)
-    if saved.get("task") != config.task:
-        raise CheckpointError(
-            f"{run_dir} holds a run of task {str(saved.get('task'))[:80]!r}, not {config.task!r}: resume it as "
-            f"that task, or train {config.task!r} into another --out"
-        )
+    if (problem := other_task(run_dir, saved, config.task)) is not None:
+        raise CheckpointError(problem)
     mine = config.to_dict()
     # a run of an older version recorded only the options it set: compare with the defaults filled in
     saved["task_options"] = _plain({**task.default_options, **saved.get("task_options", {})})

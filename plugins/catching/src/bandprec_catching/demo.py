@@ -51,13 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"planning with our refinement: {1e3 * float(np.median(single)):.2f} ms for one ball (median of "
           f"{len(single)}), {1e3 * elapsed / len(throws):.3f} ms per ball in one batch of {len(throws)}")
     if args.simulate > 0:
-        import os
-
-        from bandprec_catching.physics.simulation import ContactConfig, simulate, subset
+        from bandprec_catching.physics.simulation import ContactConfig, simulate, subset, usable_cores
 
         n = min(args.simulate, len(throws))
         contact = ContactConfig()
-        result = simulate(subset(plan, np.arange(n)), contact, workers=min(2, os.cpu_count() or 1))
+        result = simulate(subset(plan, np.arange(n)), contact, workers=min(2, usable_cores()))
         print(f"MuJoCo contact check of the first {n} plans (restitution {contact.restitution}): "
               f"caught {100 * result.success_rate:.1f} %, " + ", ".join(f"{k} {v}" for k, v in result.counts().items()))
     return 0
