@@ -62,7 +62,7 @@ def main() -> None:
     t0 = time.perf_counter()
     solution = bandprec.solve(
         task.robot, plan.q.detach().numpy(), plan.q_start.detach().numpy(), dt=task.dt, task_loss=task_loss,
-        residuals=terms, weights={k: weights[k] for k in names}, data={k: v.numpy() for k, v in extras.items()},
+        residuals=terms, constraints=(), weights={k: weights[k] for k in names}, data={k: v.numpy() for k, v in extras.items()},
         max_iterations=args.iterations, tolerance=1e-9,
     )
     seconds = time.perf_counter() - t0

@@ -70,7 +70,7 @@ def main() -> None:
 
     t0 = time.perf_counter()
     solution = bandprec.solve(
-        task.robot, out.q.detach().numpy(), start.numpy(), dt=dt, task_loss=task_loss, residuals=terms,
+        task.robot, out.q.detach().numpy(), start.numpy(), dt=dt, task_loss=task_loss, residuals=terms, constraints=(),
         weights={t.name: weights[t.name] for t in terms}, data={k: v.numpy() for k, v in extras.items()},
         max_iterations=args.iterations, tolerance=1e-9,
     )

@@ -39,7 +39,7 @@ def main() -> None:
     terms = bandprec.default_residuals() + [
         bandprec.FramePosition("tool0", name="target", time="t", target="p", scale=math.sqrt(2.0))
     ]
-    kwargs = dict(dt=0.008, residuals=terms, weights={"target": args.alpha},
+    kwargs = dict(dt=0.008, residuals=terms, constraints=(), weights={"target": args.alpha},
                   data={"t": np.array([mid * 0.008]), "p": target}, tolerance=1e-9)
     initial = np.repeat(np.array(START)[None, None], args.knots, axis=1)
     times, solution = [], None

@@ -69,7 +69,7 @@ class Problem:
         data = {"t": np.array([self.mid * 0.008]), "p": self.target[None].numpy()}
         return bandprec.solve(
             self.robot, self.initial().numpy() if initial is None else initial, self.q0[None].numpy(), dt=0.008,
-            residuals=terms, weights={"target": self.alpha}, data=data, tolerance=1e-12, max_iterations=1000,
+            residuals=terms, constraints=(), weights={"target": self.alpha}, data=data, tolerance=1e-12, max_iterations=1000,
         )
 
     def sgd(self, lr: float, **layer_options: object) -> tuple[np.ndarray, np.ndarray]:

@@ -8,7 +8,15 @@ from __future__ import annotations
 from bandprec import errors, layer, linalg, model, residuals, tasks, training
 from bandprec._native import kernels, memory
 from bandprec._native.memory import keep_freed_memory
-from bandprec.errors import BandprecError, CheckpointError, ConfigError, CorruptFileError, DivergenceError, WriteError
+from bandprec.errors import (
+    BandprecError,
+    CheckpointError,
+    ConfigError,
+    ConvergenceWarning,
+    CorruptFileError,
+    DivergenceError,
+    WriteError,
+)
 from bandprec.layer import workers
 from bandprec.layer.backward import StartGradient
 from bandprec.layer.dynamics_layer import DynamicsLayer
@@ -21,6 +29,7 @@ from bandprec.model.kinematics import Kinematics
 from bandprec.model.robot import Robot
 from bandprec.residuals import stencil
 from bandprec.residuals.base import Residual, ResidualContext, RowScaled
+from bandprec.residuals.constraints import Bound, PositionBound, TorqueBound, VelocityBound, default_bounds
 from bandprec.residuals.dynamics_terms import TerminalBraking, TorqueEffort, TorqueLimit, VelocityLimit, default_residuals
 from bandprec.residuals.frame_terms import FrameAxis, FramePosition, FrameVelocity
 from bandprec.solver import Solution, solve

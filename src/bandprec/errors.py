@@ -30,6 +30,7 @@ __all__ = [
     "CheckpointError",
     "CommandError",
     "ConfigError",
+    "ConvergenceWarning",
     "CorruptFileError",
     "DivergenceError",
     "WriteError",
@@ -53,6 +54,10 @@ class BandprecError(Exception):
 
 class ConfigError(BandprecError, ValueError):
     """A config, a config file or an argument is invalid."""
+
+
+class ConvergenceWarning(UserWarning):
+    """A solve ended before it converged (:attr:`bandprec.Solution.reason` says why, per instance)."""
 
 
 class CommandError(BandprecError):

@@ -147,6 +147,16 @@ class Robot:
         return int(self.model.nv)
 
     @property
+    def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joints' ranges (lower, upper) ``[D]`` each, from :attr:`model` (the URDF's by default); ±∞ where a joint
+        has none (continuous joints, and Pinocchio's "unlimited" ±1.8e308). Set them through
+        ``model.lowerPositionLimit`` and ``model.upperPositionLimit``."""
+        lower = np.array(self.model.lowerPositionLimit, dtype=np.float64)
+        upper = np.array(self.model.upperPositionLimit, dtype=np.float64)
+        huge = np.finfo(np.float64).max / 2
+        return np.where(lower <= -huge, -np.inf, lower), np.where(upper >= huge, np.inf, upper)
+
+    @property
     def armature(self) -> np.ndarray:
         """Motor inertia per joint (kg·m², a copy of ``model.armature``)."""
         return np.array(self.model.armature, dtype=np.float64)
