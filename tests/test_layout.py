@@ -21,6 +21,7 @@ SOURCES = {
     "bandprec": ROOT / "src" / "bandprec",
     "bandprec_catching": ROOT / "plugins" / "catching" / "src" / "bandprec_catching",
     "bandprec_reaching": ROOT / "plugins" / "reaching" / "src" / "bandprec_reaching",
+    "bandprec_via_point": ROOT / "plugins" / "via_point" / "src" / "bandprec_via_point",
 }
 MAX_MODULES_PER_PACKAGE = 12
 MAX_LINES_PER_MODULE = 400
