@@ -40,9 +40,10 @@ ARMS: dict[str, Arm] = {
         bandprec.model.robots.panda, "panda_hand_tcp", (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785),
         ((0.3, 0.4), (-0.15, -0.05), (0.45, 0.55)), ((0.35, 0.45), (0.05, 0.15), (0.35, 0.45)),
     ),
-    # the Jaco2 is slow (q̇* 36–48 °/s): small boxes near its start's tool position (-0.227, -0.165, 0.558)
+    # the Jaco2 is slow (q̇* 36–48 °/s): small boxes near its start's tool position (-0.227, -0.165, 0.558);
+    # provisional: its hardest corner pairs still fall slowly after 300 solver iterations (docs/via_point.md)
     "kinova": Arm(
         bandprec.model.robots.kinova, "j2s6s200_end_effector", (0.0, 2.9, 1.3, -2.0, 1.4, 0.0),
-        ((-0.3, -0.22), (-0.25, -0.17), (0.5, 0.58)), ((-0.22, -0.14), (-0.2, -0.12), (0.48, 0.56)),
+        ((-0.27, -0.23), (-0.21, -0.17), (0.53, 0.57)), ((-0.23, -0.19), (-0.17, -0.13), (0.5, 0.54)),
     ),
 }
