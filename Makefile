@@ -62,7 +62,7 @@ demo: $(DEMO_STAMP)
 SMOKE := .venv-smoke
 wheels: $(STAMP)
 	rm -rf dist
-	$(PIP) wheel --no-deps -w dist . plugins/reaching plugins/catching
+	$(PIP) wheel --no-deps -w dist . plugins/reaching plugins/catching plugins/via_point
 wheels-smoke: wheels
 	rm -rf $(SMOKE) && $(PYTHON) -m venv $(SMOKE)
 	$(SMOKE)/bin/python -m pip install --upgrade pip $(TORCH)
