@@ -24,6 +24,8 @@ Q0 = np.array([0.0, -1.2, 1.6, -1.97, -1.57, 0.0])
 
 
 def _reach(target, knots: int = KNOTS, **kwargs) -> bandprec.Solution:
+    """The paper's penalized problem (its limit terms, no constraints) of a reach to ``target`` at the last knot."""
+    kwargs.setdefault("constraints", ())
     terms = bandprec.default_residuals() + [
         bandprec.FramePosition("tool0", name="reach", time="t", target="p", scale=math.sqrt(2.0))
     ]

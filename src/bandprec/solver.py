@@ -47,6 +47,7 @@ from bandprec.residuals.constraints import (
     TorqueBound,
     VelocityBound,
     default_bounds,
+    model_key,
     next_shift,
     shift_key,
 )
@@ -62,8 +63,13 @@ PENALTY_GROWTH, PENALTY_MAX = 10.0, 1e12
 #: The relative decrease that ends an inner solve while a limit is still exceeded (the multipliers move
 #: next); once feasible, the inner solve goes on down to ``tolerance``.
 INNER_TOLERANCE = 1e-3
+#: A step this small (radians per knot, root mean square) that gains less than the tolerance ends the solve
+#: although the trust radius bounded it: near a kink of the active set the radius keeps the steps that small.
+SMALL_STEP = 1e-4
 #: Iterations without an accepted step after which an instance that ran out of iterations is "stalled".
 STALL = 10
+#: How often a step is solved again with the active set it predicts (:func:`solve`'s model step).
+ACTIVE_SET_ROUNDS = 2
 #: Why a solve ended, per instance (:attr:`Solution.reason`).
 REASONS = ("converged", "infeasible", "stalled", "iteration limit")
 
@@ -133,7 +139,7 @@ def solve(
     weights: Mapping[str, float] | None = None,
     data: Mapping[str, np.ndarray | torch.Tensor] | None = None,
     max_iterations: int = 200,
-    tolerance: float = 1e-10,
+    tolerance: float = 1e-9,
     feasibility: float = 1e-3,
     radius: float = 0.1,
     memory: int = 8,
@@ -224,6 +230,36 @@ def solve(
                 grad = torch.autograd.grad(lt.sum(), xt)[0].numpy().reshape(bsz, -1)
         return value, value - augmented, grad, res, excess(ctx)[1]
 
+    def model_step(ctx: ResidualContext, res: list[np.ndarray], low_rank: list, radius_b: np.ndarray) -> tuple:
+        """The trust-region step of the Gauss–Newton model, its gradient and predicted decrease. Where the step
+        changes which rows of a bound are active, the model takes the predicted active set (the quadratic piece
+        beyond each kink, linearized at q) and the step is solved again, up to ACTIVE_SET_ROUNDS times: a
+        semismooth Newton step, which the model of the current active set alone cannot foresee."""
+        current = {b.name: b.active_rows(ctx) for b in bounds}
+        masks = current
+        for round_ in range(ACTIVE_SET_ROUNDS + 1):
+            if round_ == 0:
+                mctx, mres = ctx, res
+            else:
+                mctx = spec.context(ctx.q, q_start, {**ctx.data, **{model_key(n): m for n, m in masks.items()}})
+                mctx._cache = dict(ctx._cache)
+                mres = spec.residuals(mctx)
+            dyn, _, ab, _ = spec.assemble(mctx, mres, w)
+            grad = dyn.reshape(bsz, -1) + (0.0 if g_task is None else g_task)
+            steps = trust_region_steps(ab, grad, radius_b, low_rank=low_rank)
+            # the model's value at q differs from f where its active set does: f(q) − m(s) = m(0) − m(s) − offset
+            offset = weighted_loss(mres[n_terms:], w[:, n_terms:]) - weighted_loss(res[n_terms:], w[:, n_terms:])
+            predicted = np.einsum("bn,bn->b", grad, steps.steps) - 0.5 * steps.curvature - offset
+            if not bounds or round_ == ACTIVE_SET_ROUNDS:
+                break
+            step = -steps.steps.reshape(ctx.q.shape)
+            g = [b.constraint(ctx) for b in bounds]
+            ahead = {b.name: np.isfinite(gi) & (gi + b.shift(ctx) + b.change(ctx, step) > 0.0) for b, gi in zip(bounds, g)}
+            if all(np.array_equal(ahead[n], masks[n]) for n in masks):
+                break
+            masks = ahead
+        return grad, steps, predicted
+
     t0 = time.perf_counter()
     radius_b = np.full(bsz, float(radius) * np.sqrt(knots))
     pairs: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in range(bsz)]
@@ -241,12 +277,9 @@ def solve(
         if done.all():
             break
         ctx = context(q)
-        dyn, _, ab, _ = spec.assemble(ctx, res, w)
-        grad = dyn.reshape(bsz, -1) + (0.0 if g_task is None else g_task)
         low_rank = [low_rank_curvature(p) for p in pairs]
-        steps = trust_region_steps(ab, grad, radius_b, low_rank=low_rank)
+        grad, steps, predicted = model_step(ctx, res, low_rank, radius_b)
         s = steps.steps
-        predicted = np.einsum("bn,bn->b", grad, s) - 0.5 * steps.curvature
         candidate = q - s.reshape(q.shape)
         f_new, objective_new, g_new, res_new, worst_new = evaluate(candidate, True)
         rho = np.where(predicted > 0, (f - f_new) / np.where(predicted > 0, predicted, 1.0), -1.0)
@@ -259,7 +292,9 @@ def solve(
         # (any accepted step that gains less than INNER_TOLERANCE, bounded or not: the multipliers then do the work)
         outside = np.where(accept, worst_new, worst) > feasibility
         relative = np.where(outside, max(tolerance, INNER_TOLERANCE), tolerance)
-        stationary = accept & ((f - f_new) <= relative * np.maximum(np.abs(f), 1e-300)) & (~steps.bounded | outside)
+        # (a bounded step counts too once it is tiny, SMALL_STEP radians per knot: the radius, not the loss, bounds it)
+        small = norm_s <= SMALL_STEP * np.sqrt(knots)
+        stationary = accept & ((f - f_new) <= relative * np.maximum(np.abs(f), 1e-300)) & (~steps.bounded | outside | small)
         stationary |= ~accept & ~done & (radius_b <= 1e-12 * np.sqrt(knots))
         for b in np.flatnonzero(accept):
             if g_task is not None and memory:

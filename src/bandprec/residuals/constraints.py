@@ -30,12 +30,17 @@ from bandprec.model.robot import Robot
 from bandprec.residuals import stencil
 from bandprec.residuals.base import ResidualContext, RowScaled
 
-__all__ = ["Bound", "PositionBound", "TorqueBound", "VelocityBound", "default_bounds", "next_shift", "shift_key"]
+__all__ = ["Bound", "model_key", "PositionBound", "TorqueBound", "VelocityBound", "default_bounds", "next_shift", "shift_key"]
 
 
 def shift_key(name: str) -> str:
     """The data key of a bound's shift σ = λ/μ (``ResidualContext.data``)."""
     return f"{name}_shift"
+
+
+def model_key(name: str) -> str:
+    """The data key of a predicted active set of a bound (``[B, T+1, D]`` bool, :meth:`Bound.active_rows`)."""
+    return f"{name}_model"
 
 
 def next_shift(g: np.ndarray, shift: np.ndarray) -> np.ndarray:
@@ -88,14 +93,34 @@ class Bound:
             raise ValueError(f"data[{key!r}] must have shape {list(want)} for bound {self.name!r}, got {list(value.shape)}")
         return value
 
-    def residual(self, ctx: ResidualContext) -> np.ndarray:
+    def active_rows(self, ctx: ResidualContext) -> np.ndarray:
+        """The rows of the model ``[B, T+1, D]`` bool: those with g + σ > 0, or the predicted active set given in
+        ``ctx.data[model_key(name)]`` (the model of a step that changes the active set, :func:`bandprec.solve`)."""
         g = self.constraint(ctx)
+        model = ctx.data.get(model_key(self.name))
+        if model is None:
+            return np.isfinite(g) & (g + self.shift(ctx) > 0.0)
+        return np.isfinite(g) & np.asarray(model, dtype=bool)
+
+    def residual(self, ctx: ResidualContext) -> np.ndarray:
+        """max(0, g + σ); with a predicted active set, g + σ on its rows (the quadratic piece beyond the kink)."""
+        g = self.constraint(ctx)
+        if model_key(self.name) in ctx.data:
+            return np.where(self.active_rows(ctx), g + self.shift(ctx), 0.0)
         return np.where(np.isfinite(g), np.maximum(g + self.shift(ctx), 0.0), 0.0)
 
     def jacobian(self, ctx: ResidualContext) -> RowScaled:
-        active = self.residual(ctx) > 0.0
         jac = self._jacobian(ctx)
-        return RowScaled(np.where(active, jac.scale, 0.0), jac.base)
+        return RowScaled(np.where(self.active_rows(ctx), jac.scale, 0.0), jac.base)
+
+    def change(self, ctx: ResidualContext, step: np.ndarray) -> np.ndarray:
+        """∂g·step ``[B, T+1, D]``: the first-order change of g along a change ``step`` ``[B, T, D]`` of the free
+        knots (the start fixed), on every row with a limit (0 elsewhere)."""
+        jac = self._jacobian(ctx)
+        window = stencil.windows(step, np.zeros_like(ctx.q_start), self.offsets)  # [B, T+1, S, D]
+        base = np.broadcast_to(jac.base, (ctx.batch, ctx.knots, *jac.base.shape[2:]))
+        out = np.einsum("btmsd,btsd->btm", base, window) * jac.scale
+        return np.where(np.isfinite(self.constraint(ctx)), out, 0.0)
 
     def _jacobian(self, ctx: ResidualContext) -> RowScaled:
         raise NotImplementedError
