@@ -28,6 +28,7 @@ from bandprec.residuals.constraints import (
     TorqueBound,
     VelocityBound,
     default_bounds,
+    model_key,
     next_shift,
     shift_key,
 )
@@ -86,6 +87,21 @@ def test_bounds_equal_pinocchio_and_their_gradient_and_curvature_the_finite_diff
         finite = np.isfinite(ref)
         np.testing.assert_array_equal(np.isfinite(got), finite)
         np.testing.assert_allclose(got[finite], ref[finite], rtol=1e-9, atol=1e-9)
+    step = np.cos(np.arange(T * D)).reshape(q.shape) * 1e-2  # a fixed direction: the change of g along it
+    for b in bounds:
+        eps = 1e-5
+        plus = b.constraint(spec.context(q + eps * step, q_start, data))
+        minus = b.constraint(spec.context(q - eps * step, q_start, data))
+        # rows with a limit, away from the kink of |·| at 0 (the ratio g + 1 stays clear of 0 on both sides)
+        rows = np.isfinite(plus) & (np.minimum(plus, minus) > -1 + 1e-3)
+        fd_change = (np.where(rows, plus, 0) - np.where(rows, minus, 0)) / (2 * eps)
+        np.testing.assert_allclose(np.where(rows, b.change(ctx, step), 0.0), fd_change,
+                                   atol=1e-6 * max(1.0, np.abs(fd_change).max()))
+        assert (b.change(ctx, step)[~np.isfinite(plus)] == 0).all()
+        mask = np.isfinite(b.constraint(ctx)) & (np.arange(D) % 2 == 0)  # a predicted active set: g + σ on its rows
+        masked = spec.context(q, q_start, {**data, model_key(b.name): mask})
+        np.testing.assert_allclose(b.residual(masked), np.where(mask, b.constraint(ctx) + data[shift_key(b.name)], 0.0))
+        np.testing.assert_array_equal(b.jacobian(masked).scale != 0, mask & (b._jacobian(ctx).scale != 0))
     residuals = spec.residuals(ctx)
     for b, s, r in zip(bounds, shifts, residuals):  # r = max(0, g + σ) where the bound has rows
         g = b.constraint(ctx)
