@@ -186,6 +186,7 @@ class DynamicsLayer(nn.Module):
     start_gradient = property(lambda self: self._spec.start_gradient, doc="See :data:`StartGradient`.")
     precondition = property(lambda self: self._spec.precondition, doc="Whether the backward applies H⁻¹.")
     trust_region = property(lambda self: self._spec.trust_region, doc="The step control (None: fixed damping).")
+    residuals = property(lambda self: list(self._spec.terms), doc="The residual terms, in the order of ``names``.")
 
     def new_memory(self) -> StepMemory:
         """A fresh :class:`StepMemory` with this layer's trust-region settings, for a loop that optimizes the same

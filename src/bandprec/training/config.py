@@ -22,9 +22,11 @@ from bandprec._native import kernels
 from bandprec.errors import ConfigError
 from bandprec.layer.dynamics_layer import DynamicsLayer
 from bandprec.linalg.trust_region import TrustRegion
-from bandprec.residuals.dynamics_terms import default_residuals
+from bandprec.residuals.constraints import Bound, default_bounds
+from bandprec.residuals.dynamics_terms import TorqueEffort, default_residuals
 from bandprec.tasks.registry import load_task
 from bandprec.tasks.task import Task
+from bandprec.training.multipliers import SharedMultipliers
 
 __all__ = ["TrainConfig", "build_layer", "load_config", "resolve_config"]
 
@@ -61,6 +63,12 @@ class TrainConfig:
     start_gradient: str = "none"
     torque_limit_fraction: float = 0.9
     velocity_limit_fraction: float = 0.9
+    # "penalty": the paper's soft limits (eqs. 9, 10); "constraints": the robot's torque, velocity and position limits
+    # as constraints at constraint_fraction of each, multipliers shared by the samples (bandprec.training.multipliers)
+    limits: str = "penalty"
+    constraint_fraction: float = 0.95
+    constraint_penalty: float = 100.0
+    dual_rate: float = 1.0
     workers: int = field(default_factory=_default_workers)
 
     @classmethod
@@ -97,6 +105,16 @@ class TrainConfig:
                 _is_num(self.velocity_limit_fraction) and 0 <= self.velocity_limit_fraction < 1,
                 f"velocity_limit_fraction must lie in [0, 1), got {_show(self.velocity_limit_fraction)}",
             ),
+            (self.limits in ("penalty", "constraints"), f"limits must be penalty or constraints, got {_show(self.limits)}"),
+            (
+                _is_num(self.constraint_fraction) and 0 < self.constraint_fraction <= 1,
+                f"constraint_fraction must lie in (0, 1], got {_show(self.constraint_fraction)}",
+            ),
+            (
+                _is_num(self.constraint_penalty) and 0 < self.constraint_penalty < math.inf,
+                f"constraint_penalty must be a positive number, got {_show(self.constraint_penalty)}",
+            ),
+            (_is_num(self.dual_rate) and 0 < self.dual_rate <= 1, f"dual_rate must lie in (0, 1], got {_show(self.dual_rate)}"),
             (
                 self.lr_schedule in ("step", "cosine", "constant"),
                 f"lr_schedule must be step, cosine or constant, got {_show(self.lr_schedule)}",
@@ -241,10 +259,18 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     return data
 
 
+def build_multipliers(layer: DynamicsLayer, config: TrainConfig) -> SharedMultipliers | None:
+    """The shared multipliers of the layer's bounds (None without any)."""
+    bounds = [t for t in layer.residuals if isinstance(t, Bound)]
+    return SharedMultipliers(bounds, config.constraint_penalty, config.dual_rate) if bounds else None
+
+
 def build_layer(task: Task, config: TrainConfig) -> DynamicsLayer:
     """The dynamics layer of a run: the task's residual terms (or the paper's three) and its task residuals."""
     terms = task.residuals()
-    if terms is None:
+    if terms is None and config.limits == "constraints":
+        terms = [TorqueEffort(), *default_bounds(config.constraint_fraction)]
+    elif terms is None:
         terms = default_residuals(config.torque_limit_fraction, config.velocity_limit_fraction)
     return DynamicsLayer(
         task.robot,

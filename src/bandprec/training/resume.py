@@ -6,6 +6,7 @@ A resume continues a run with the numbers of an uninterrupted one; only ``steps`
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,9 @@ def _check_resume(run_dir: Path, config: TrainConfig, task: Task) -> _RunConfig:
     if (problem := other_task(run_dir, saved, config.task)) is not None:
         raise CheckpointError(problem)
     mine = config.to_dict()
+    for f in dataclasses.fields(TrainConfig):  # a key added after the run was made: the run had its default
+        if f.name not in saved and f.default is not dataclasses.MISSING:
+            saved[f.name] = f.default
     # a run of an older version recorded only the options it set: compare with the defaults filled in
     saved["task_options"] = _plain({**task.default_options, **saved.get("task_options", {})})
     mine["task_options"] = _plain({**task.default_options, **mine["task_options"]})

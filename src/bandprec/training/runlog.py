@@ -10,13 +10,14 @@ import csv
 import io
 import os
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 
 from bandprec.errors import CheckpointError
 from bandprec.training.atomic import open_regular, write_atomic
 from bandprec.training.rundir import RunDir
 
-__all__ = ["RESUME_RETRY", "RunLog", "read_log"]
+__all__ = ["RESUME_RETRY", "RunLog", "postfix", "read_log"]
 
 #: What a failed write of a run's file on a full disk advises.
 RESUME_RETRY = "free space and resume (--resume)"
@@ -107,3 +108,12 @@ class RunLog:
         self.fh.close()
         if self.tb is not None:
             self.tb.close()
+
+
+def postfix(row: Mapping[str, float], units: Mapping[str, str]) -> str:
+    """The unweighted loss terms with their units (the dynamics terms are dimensionless, eqs. 7, 9, 10)."""
+    skip = {"step", "lr", "time"}
+    return " ".join(
+        f"{k}={v:.3g}" + (f" {units[k]}" if units.get(k) else "")
+        for k, v in row.items() if k not in skip and not k.startswith(("w_", "x_", "step_", "lambda_"))
+    )

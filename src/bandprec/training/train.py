@@ -33,9 +33,10 @@ from bandprec.linalg.band import NotPositiveDefiniteError
 from bandprec.tasks.registry import load_task
 from bandprec.tasks.schedule import Schedule, check_lr_factors
 from bandprec.tasks.task import Task
-from bandprec.training.config import TrainConfig, build_layer, load_config, resolve_config
+from bandprec.training.config import TrainConfig, build_layer, build_multipliers, load_config, resolve_config
 from bandprec.training.distributed import Ranks
 from bandprec.training.distributed import ranks as current_ranks
+from bandprec.training.multipliers import SharedMultipliers
 from bandprec.training.resume import RESUME_MAY_CHANGE, prepare_run_dir, resume_changes, show  # noqa: F401
 from bandprec.training.rundir import (  # CHECKSUM, FINAL_MODEL, LOG: names this module held before the split
     CHECKPOINT,
@@ -53,6 +54,7 @@ from bandprec.training.rundir import (  # CHECKSUM, FINAL_MODEL, LOG: names this
 )
 from bandprec.training.runlock import RunLock
 from bandprec.training.runlog import RESUME_RETRY, RunLog
+from bandprec.training.runlog import postfix as _postfix  # noqa: F401 (its home before)
 
 __all__ = [
     "CheckpointError", "RunResult", "TrainConfig", "build_layer", "load_checkpoint", "load_config", "load_run",
@@ -209,6 +211,9 @@ def _train(config: TrainConfig, run_dir: Any, lock: RunLock, resume: bool, progr
             print(f"{run_dir}: resumed at step {c['step']}: {c['key']} {show(c['old'])} → {show(c['new'])}", flush=True)
     # ranks replace the layer's helper processes: each rank computes its slice in its own process
     layer = build_layer(task, config if ranks.world == 1 else dataclasses.replace(config, workers=0))
+    multipliers = build_multipliers(layer, config)  # limits as constraints: their shared multipliers
+    if multipliers is not None and checkpoint is not None:
+        multipliers.load_state_dict(checkpoint.get("constraints", {}))
 
     def state(step: int) -> dict[str, Any]:
         """The checkpoint of ``step``: a copy, so that later steps leave it as it is."""
@@ -221,6 +226,7 @@ def _train(config: TrainConfig, run_dir: Any, lock: RunLock, resume: bool, progr
             "task": copy.deepcopy(schedule.state_dict()),  # the schedule's state (the key of older versions)
             "task_name": config.task,  # what the model is: a checkpoint loads as a model file (Catcher.load)
             "task_options": copy.deepcopy(config.task_options),
+            **({"constraints": copy.deepcopy(multipliers.state_dict())} if multipliers is not None else {}),
         }
 
     saved_step = start if checkpoint is not None else None  # the step of the checkpoint on disk
@@ -263,7 +269,7 @@ def _train(config: TrainConfig, run_dir: Any, lock: RunLock, resume: bool, progr
                 for g in optimizer.param_groups:
                     g["lr"] = config.lr * factor * lr_factors.get(g.get("name"), 1.0)
                 try:
-                    row = _train_step(task, schedule.weights(step + 1), model, layer, optimizer, generator, config,
+                    row = _train_step(task, schedule.weights(step + 1), model, layer, optimizer, generator, config, multipliers,
                                       step, recent, ranks)
                 except _Diverged as exc:
                     raise diverged(str(exc)) from None
@@ -320,6 +326,7 @@ def _train_step(
     optimizer: torch.optim.Optimizer,
     generator: torch.Generator,
     config: TrainConfig,
+    multipliers: SharedMultipliers | None,
     step: int,
     recent: collections.deque[float],
     ranks: Ranks,
@@ -337,7 +344,11 @@ def _train_step(
         try:
             # a fresh memory: the samples change every step, so it learns nothing; it hands the steps back
             memory = layer.new_memory()
-            q_out, dyn = layer(trajectory.q, trajectory.q_start, data=trajectory.extras, memory=memory)
+            data = dict(trajectory.extras)
+            if multipliers is not None:  # the bounds' shared shifts σ = λ/μ, and their weights μ
+                data |= multipliers.data(*trajectory.q.shape)
+                weights = {**weights, **multipliers.weights()}
+            q_out, dyn = layer(trajectory.q, trajectory.q_start, data=data, memory=memory)
         except FloatingPointError as exc:  # finite, but so far out that the dynamics overflow
             problem = f"training diverged at step {n}: {exc}"
     problem = ranks.first(problem)
@@ -375,6 +386,9 @@ def _train_step(
         torch.nn.utils.clip_grad_norm_(params, config.clip_grad_norm)
     optimizer.step()
     row = {"total": value}
+    if multipliers is not None:  # the dual-ascent step on the whole batch's plans (the same on every rank)
+        parts = ranks.gather((trajectory.q.detach(), trajectory.q_start.detach()))
+        row |= multipliers.update(task.robot, task.dt, *(torch.cat([p[i] for p in parts]) for i in (0, 1)))
     row.update({k: means[k] for k in terms if k not in layer.curvature_only})
     row.update({f"w_{k}": float(w) for k, w in weights.items()})
     steps = memory.last_steps
@@ -384,11 +398,3 @@ def _train_step(
         row["step_damping"] = float(np.median(damping))
     return row
 
-
-def _postfix(row: Mapping[str, float], units: Mapping[str, str]) -> str:
-    """The unweighted loss terms with their units (the dynamics terms are dimensionless, eqs. 7, 9, 10)."""
-    skip = {"step", "lr", "time"}
-    return " ".join(
-        f"{k}={v:.3g}" + (f" {units[k]}" if units.get(k) else "")
-        for k, v in row.items() if k not in skip and not k.startswith(("w_", "x_", "step_"))
-    )
