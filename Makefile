@@ -15,7 +15,7 @@ SHELL := /bin/bash
 # pip's build output only shows with -v: keep its steps and bandprec's own build lines (the kernels), log the rest
 SHOWN = 2>&1 | tee -a $(VENV)/install.log | grep --line-buffered -E '^(Collecting|Obtaining|Installing|Successfully)|bandprec:|ERROR|rror:'
 
-.PHONY: all install test fuzz demo wheels wheels-smoke bench bench-step-control bench-crocoddyl results clean
+.PHONY: all install test fuzz demo wheels wheels-smoke bench bench-suite bench-step-control bench-crocoddyl results clean
 
 all: test
 
@@ -75,6 +75,13 @@ wheels-smoke: wheels
 bench: $(STAMP)
 	$(BIN)/python benchmarks/layer_speed.py
 	$(BIN)/python benchmarks/task_speed.py
+
+# Across robots, tasks and methods (docs/benchmarks.md, "Across robots, tasks and methods"): per-instance solves,
+# limits as penalties or constraints in a solve and in training (3 seeds); ≈ 40 min on 2 cores.
+bench-suite: $(STAMP)
+	$(BIN)/python benchmarks/suite.py
+	$(BIN)/python benchmarks/limits_solve.py
+	$(BIN)/python benchmarks/limits_training.py
 
 # The step control on untuned per-instance problems (robots × lengths × task weights × learning rates); ≈ 30 min.
 bench-step-control: $(STAMP)

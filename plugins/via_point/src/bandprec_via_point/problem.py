@@ -40,7 +40,7 @@ def position_limit_ratios(robot: bandprec.Robot, q: torch.Tensor | np.ndarray) -
 @dataclass
 class InstanceProblem:
     """The task's loss for single trajectories, as :func:`bandprec.solve` takes it: the dynamics terms (the
-    library's defaults), the braking term and the via and goal terms in residual form (``FramePosition`` with
+    paper's penalties, or the effort with ``constraints``), the braking term and the via and goal terms in residual form (``FramePosition`` with
     ``gradient=True``, scale √2: w·½‖r‖² = w·‖Δp‖², the training loss), their weights and data, the start and an
     initial guess. :meth:`solve` runs it; ``bandprec.solve(p.robot, p.q, p.q_start, **p.kwargs())`` is the same.
     """
@@ -52,10 +52,13 @@ class InstanceProblem:
     residuals: Sequence[bandprec.Residual]
     weights: Mapping[str, float]
     data: Mapping[str, np.ndarray]  #: the targets "via", "goal" [B, 3] and the times "t_via", "t_goal" [B] (s)
+    constraints: Sequence[bandprec.Bound] = ()  #: the limits as constraints (none: the penalties in residuals)
 
     def kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :func:`bandprec.solve` after robot, q and q_start."""
-        return {"dt": self.dt, "residuals": list(self.residuals), "weights": dict(self.weights), "data": dict(self.data)}
+        return {"dt": self.dt, "residuals": list(self.residuals), "constraints": list(self.constraints),
+                "weights": {k: v for k, v in self.weights.items() if k in {t.name for t in self.residuals}},
+                "data": dict(self.data)}
 
     def solve(self, **options: Any) -> bandprec.Solution:
         """:func:`bandprec.solve` on this problem; ``options``: its ``max_iterations``, ``tolerance``, ``radius``…"""

@@ -173,12 +173,21 @@ class ViaPoint(Task):
             w["via_curvature"], w["goal_curvature"] = w["via"], w["goal"]
         return bandprec.Schedule(w)
 
-    def instance_problem(self, inputs: torch.Tensor, initial: torch.Tensor | None = None) -> InstanceProblem:
+    def instance_problem(
+        self, inputs: torch.Tensor, initial: torch.Tensor | None = None, limits: str = "penalty", fraction: float = 1.0,
+    ) -> InstanceProblem:
         """The same loss for per-instance optima (:func:`bandprec.solve`): one trajectory per row of ``inputs``
-        ``[B, 6]``, from ``initial`` ``[B, T, D]`` (default: resting at the start)."""
+        ``[B, 6]``, from ``initial`` ``[B, T, D]`` (default: resting at the start). ``limits``: "penalty", the
+        paper's soft limits of a run with ``limits: penalty``; "constraints", the effort with the robot's limits
+        as constraints at ``fraction`` of each (a run with ``limits: constraints``)."""
+        if limits not in ("penalty", "constraints"):
+            raise ValueError(f"limits must be penalty or constraints, got {limits!r}")
         inputs = torch.as_tensor(inputs, dtype=torch.float64)
         b = len(inputs)
         dynamics = self.residuals()
+        constraints: list[bandprec.Bound] = []
+        if dynamics is None and limits == "constraints":
+            dynamics, constraints = [bandprec.TorqueEffort()], bandprec.default_bounds(fraction)
         dynamics = bandprec.default_residuals() if dynamics is None else list(dynamics)
         q = self.start.expand(b, self.knots, self._robot.dof) if initial is None else initial
         data = {
@@ -188,7 +197,7 @@ class ViaPoint(Task):
         return InstanceProblem(
             self._robot, self.dt, np.array(q.detach().numpy(), dtype=np.float64),
             self.start.expand(b, self._robot.dof).numpy().copy(), dynamics + self._braking() + self._frame_terms(True),
-            self._weights(), data,
+            self._weights(), data, constraints,
         )
 
     # -- evaluation ---------------------------------------------------------------------
