@@ -127,7 +127,9 @@ def run_per_instance(problem: dict, iterations: int, method: str, adam_lr: float
         data = {k: v[b : b + 1] for k, v in problem["data"].items()}
         x0 = np.tile(start, KNOTS)
         if method == "L-BFGS":
-            fun = lambda x: value_and_gradient(spec, w, x.reshape(KNOTS, dof), start, data)  # noqa: E731
+            def fun(x: np.ndarray, data: dict = data) -> tuple[float, np.ndarray]:
+                return value_and_gradient(spec, w, x.reshape(KNOTS, dof), start, data)
+
             x = scipy.optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", options={"maxiter": iterations}).x
         else:
             x, m, v = x0.copy(), np.zeros_like(x0), np.zeros_like(x0)
