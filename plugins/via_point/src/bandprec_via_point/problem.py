@@ -41,8 +41,9 @@ def position_limit_ratios(robot: bandprec.Robot, q: torch.Tensor | np.ndarray) -
 class InstanceProblem:
     """The task's loss for single trajectories, as :func:`bandprec.solve` takes it: the dynamics terms (the
     paper's penalties, or the effort with ``constraints``), the braking term and the via and goal terms in
-    residual form (``FramePosition`` with ``gradient=True``, scale √2: w·½‖r‖² = w·‖Δp‖², the training loss), their weights and data, the start and an
-    initial guess. :meth:`solve` runs it; ``bandprec.solve(p.robot, p.q, p.q_start, **p.kwargs())`` is the same.
+    residual form (``FramePosition`` with ``gradient=True``, scale √2: w·½‖r‖² = w·‖Δp‖², the training loss),
+    their weights and data, the start and an initial guess. :meth:`solve` runs it;
+    ``bandprec.solve(p.robot, p.q, p.q_start, **p.kwargs())`` is the same.
     """
 
     robot: bandprec.Robot
