@@ -85,8 +85,9 @@ class Solution:
         initial_loss: ``[B]``, f_b at the initial guess; ``initial_loss - loss`` is what the solve gained (when
             the initial guess breaks a limit, the solve may have to give some of the objective up).
         iterations: ``[B]`` int, the accepted trust-region steps of each sample (rejected ones not counted).
-        converged: ``[B]`` bool: a stationary point of the inner problem (a step inside the trust region lowered
-            it by less than ``tolerance`` relative to it, or no step is accepted down to a vanishing radius)
+        converged: ``[B]`` bool: a stationary point of the inner problem (a step inside the trust region, or a
+            tiny one, :data:`SMALL_STEP`, lowered it by less than ``tolerance`` relative to it, or no step is
+            accepted down to a vanishing radius)
             that keeps every constraint to ``feasibility``. A stationary point is a local minimum: it may
             still hold a large loss, as for a target out of reach that the arm points at.
         reason: ``[B]`` str, one of :data:`REASONS`: "converged"; "infeasible" (the penalty grew past
