@@ -30,13 +30,19 @@ def assert_clear_error(exc: BaseException, *names: str) -> None:
     )
 
 
-def run_here(args: list[str]) -> tuple[int, str, str]:
-    """``bandprec ARGS`` in this process: exit code, stdout, stderr."""
+def run_here(args: list[str], exits: bool = False) -> tuple[int, str, str]:
+    """``bandprec ARGS`` in this process: exit code, stdout, stderr. With ``exits``, argparse's own exits (``--help``,
+    a usage error: SystemExit) give their code as the process would end with it; without, they propagate."""
     out, err = io.StringIO(), io.StringIO()
     formatwarning = warnings.formatwarning  # main() replaces it
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            code = main(args)
+            try:
+                code = main(args)
+            except SystemExit as exc:
+                if not exits:
+                    raise
+                code = exc.code
     finally:
         warnings.formatwarning = formatwarning
     return code, out.getvalue(), err.getvalue()

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _fuzz import run_here
 
 BIN = Path(sys.executable).with_name("bandprec")
 TINY = {"task_options": {"knots": 8, "hidden": 8, "test_grid": 2, "reach_time": None}, "workers": 0, "checkpoint_every": 2,
@@ -19,6 +20,14 @@ TINY = {"task_options": {"knots": 8, "hidden": 8, "test_grid": 2, "reach_time": 
 
 def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([str(BIN), *args], capture_output=True, text=True, timeout=timeout)
+
+
+def here(*args: str) -> subprocess.CompletedProcess:
+    """``bandprec ARGS`` by its main() in this process, argparse's exits included: the words and exit codes of the
+    command without an interpreter's start (≈ 5 s each, torch's import). The process itself, its entry points,
+    signals and pipes, is what the tests that ``run`` it check."""
+    code, out, err = run_here(list(args), exits=True)
+    return subprocess.CompletedProcess(args, code, out, err)
 
 
 def one_line_error(proc: subprocess.CompletedProcess, pattern: str) -> None:
@@ -56,25 +65,25 @@ def test_tasks_lists_reaching():
 
 @pytest.mark.parametrize("sub", [[], ["tasks"], ["train"], ["eval"], ["plot"]])
 def test_help(sub):
-    proc = run(*sub, "--help")
+    proc = here(*sub, "--help")
     assert proc.returncode == 0 and "usage: bandprec" in proc.stdout
 
 
 def test_train_eval_round_trip(tmp_path, tiny_config):
     out = tmp_path / "run"
-    proc = run("train", "reaching", "--steps", "3", "--config", str(tiny_config), "--out", str(out), "--quiet")
+    proc = here("train", "reaching", "--steps", "3", "--config", str(tiny_config), "--out", str(out), "--quiet")
     assert proc.returncode == 0, proc.stderr
     assert (out / "model.pt").is_file() and (out / "log.csv").is_file() and (out / "config.json").is_file()
-    proc = run("eval", str(out))
+    proc = here("eval", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "position_error_mean_mm" in proc.stdout
     metrics = json.loads((out / "eval.json").read_text())
     assert metrics["test_targets"] == 8.0 and metrics["position_error_mean_mm"] > 0
-    proc = run("plot", str(out))
+    proc = here("plot", str(out))
     assert proc.returncode == 0, proc.stderr
     png = out / "training.png"
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
-    one_line_error(run("plot", str(tmp_path / "nowhere")), "no training log")
+    one_line_error(here("plot", str(tmp_path / "nowhere")), "no training log")
 
 
 def test_kill_and_resume(tmp_path, tiny_config):
@@ -90,7 +99,8 @@ def test_kill_and_resume(tmp_path, tiny_config):
     saved = torch.load(out / "checkpoint.pt", weights_only=True)["step"]
     logged = len((out / "log.csv").read_text().splitlines()) - 1
     assert logged >= saved  # the steps after the checkpoint are lost, no more
-    done = run("train", "reaching", "--steps", str(saved + 6), "--out", str(out), "--resume", "--quiet")
+    # the kill was real (a process of its own); the resume needs none
+    done = here("train", "reaching", "--steps", str(saved + 6), "--out", str(out), "--resume", "--quiet")
     assert done.returncode == 0, done.stderr
     assert (out / "model.pt").is_file()
     steps = [int(line.split(",")[0]) for line in (out / "log.csv").read_text().splitlines()[1:]]
@@ -108,26 +118,26 @@ def test_ctrl_c_checkpoints_and_tells_how_to_resume(tmp_path, tiny_config):
 
 
 def test_errors_are_one_line(tmp_path, tiny_config):
-    one_line_error(run("train", "nosuchtask"), r"unknown task 'nosuchtask'; known tasks: .*reaching")
-    one_line_error(run("eval", str(tmp_path / "missing")), "no such run directory")
+    one_line_error(here("train", "nosuchtask"), r"unknown task 'nosuchtask'; known tasks: .*reaching")
+    one_line_error(here("eval", str(tmp_path / "missing")), "no such run directory")
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
-    one_line_error(run("train", "reaching", "--config", str(bad)), "cannot parse config file")
+    one_line_error(here("train", "reaching", "--config", str(bad)), "cannot parse config file")
     bad.write_text(json.dumps({"lr": -1}))
-    one_line_error(run("train", "reaching", "--config", str(bad), "--out", str(tmp_path / "x")), "lr must be positive")
-    one_line_error(run("train", "reaching", "--steps", "-3", "--out", str(tmp_path / "y")), "steps must be")
-    one_line_error(run("train", "reaching", "--out", str(tmp_path / "nothing"), "--resume"), "no run to resume")
+    one_line_error(here("train", "reaching", "--config", str(bad), "--out", str(tmp_path / "x")), "lr must be positive")
+    one_line_error(here("train", "reaching", "--steps", "-3", "--out", str(tmp_path / "y")), "steps must be")
+    one_line_error(here("train", "reaching", "--out", str(tmp_path / "nothing"), "--resume"), "no run to resume")
     out = tmp_path / "run"
-    assert run("train", "reaching", "--steps", "2", "--config", str(tiny_config), "--out", str(out), "--quiet").returncode == 0
+    assert here("train", "reaching", "--steps", "2", "--config", str(tiny_config), "--out", str(out), "--quiet").returncode == 0
     (out / "model.pt").write_bytes(b"garbage")
-    one_line_error(run("eval", str(out)), "not a readable bandprec checkpoint")
-    one_line_error(run("train", "reaching", "--config", str(tiny_config), "--out", str(out)), "already holds a run")
+    one_line_error(here("eval", str(out)), "not a readable bandprec checkpoint")
+    one_line_error(here("train", "reaching", "--config", str(tiny_config), "--out", str(out)), "already holds a run")
 
 
 def test_argument_errors_exit_nonzero():
-    proc = run("train")
+    proc = here("train")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    proc = run("frobnicate")
+    proc = here("frobnicate")
     assert proc.returncode == 2 and "invalid choice" in proc.stderr
 
 
