@@ -1,12 +1,14 @@
 """The plugin contract: three required methods and the constructor's robot; every other member has a default.
 
 The worked example of docs/plugins.md, ``examples/minimal_plugin``, is installed as a real plugin (a
-distribution with an entry point, into a temporary folder) and trained and evaluated from the command line.
+distribution with an entry point, into a temporary folder) and listed, trained and evaluated by the command (its
+main(), in one fresh process that sees the installed plugin).
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import shutil
 import subprocess
@@ -109,16 +111,34 @@ def test_the_example_installs_as_a_plugin_trains_and_evaluates(tmp_path):
     )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(target), os.environ.get("PYTHONPATH", "")])}
 
-    def bandprec_cli(*args: str) -> str:
-        out = subprocess.run([sys.executable, "-m", "bandprec", *args], env=env, capture_output=True, text=True,
-                             timeout=300)
-        assert out.returncode == 0, out.stderr
-        return out.stdout
-
-    assert "minimal" in bandprec_cli("tasks")
     run = tmp_path / "run"
-    bandprec_cli("train", "minimal", "--steps", "3", "--out", str(run), "--quiet")
+    tasks, _, report = _commands(env, ["tasks"], ["train", "minimal", "--steps", "3", "--out", str(run), "--quiet"],
+                                 ["eval", str(run)])
+    assert "minimal" in tasks
     log = (run / "log.csv").read_text().splitlines()
     assert log[0].startswith("step,") and len(log) == 4
-    report = bandprec_cli("eval", str(run))
     assert "position_mean" in report and "max_velocity_ratio" in report
+
+
+_COMMANDS = """
+import contextlib, io, json, sys
+from bandprec.cli import main
+results = []
+for args in json.loads(sys.argv[1]):
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main(args)
+    results.append((code, out.getvalue()))
+print(json.dumps(results))
+"""
+
+
+def _commands(env: dict[str, str], *commands: list[str]) -> list[str]:
+    """``bandprec ARGS`` for each of ``commands``, one after the other, by the command's main() in one fresh process
+    that sees the installed plugin (one start of torch, not one each): the output of each; each must exit 0."""
+    out = subprocess.run([sys.executable, "-c", _COMMANDS, json.dumps(commands)], env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    results = json.loads(out.stdout.splitlines()[-1])
+    assert [code for code, _ in results] == [0] * len(commands), (results, out.stderr)
+    return [text for _, text in results]
