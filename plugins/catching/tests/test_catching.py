@@ -230,10 +230,12 @@ def test_short_training_run_and_planner(tmp_path):
     assert metrics["throws"] == 32 and metrics["catch_error_mean_mm"] > 0 and "collisions" in metrics
 
 
-def test_shipped_model_and_catch_command():
+def test_shipped_model_and_catch_command(capsys):
     import subprocess
     import sys
     from pathlib import Path
+
+    from bandprec.cli import main
 
     catcher = Catcher.load()  # the model shipped inside the package
     throws = sample_throws(8, torch.Generator().manual_seed(11)).numpy()
@@ -245,14 +247,16 @@ def test_shipped_model_and_catch_command():
     proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "catch at t = " in proc.stdout and "bat–ball distance at the catch: 0.0 mm" in proc.stdout  # our refinement
-    proc = subprocess.run(args + ["--refine", "newton"], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "kinematic" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run([exe, "catch", "--position", "1", "0", "-0.5", "--velocity", "0", "0", "-1"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 1 and "cannot be served" in proc.stdout
-    proc = subprocess.run([exe, "catch", "--position", "1", "0", "--velocity", "0", "0", "-1"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    # the others by the command's main() in this process: its exit codes and words, without a process's start each
+    with pytest.raises(SystemExit) as usage:  # argparse's usage errors end the process with their code
+        main(args[1:] + ["--refine", "newton"])
+    err = capsys.readouterr().err
+    assert usage.value.code == 2 and "kinematic" in err and "Traceback" not in err
+    assert main(["catch", "--position", "1", "0", "-0.5", "--velocity", "0", "0", "-1"]) == 1
+    assert "cannot be served" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as usage:
+        main(["catch", "--position", "1", "0", "--velocity", "0", "0", "-1"])
+    assert usage.value.code == 2 and "Traceback" not in capsys.readouterr().err
 
 
 def test_collision_checker_finds_self_and_mount_collisions():
