@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -144,8 +145,13 @@ def test_bad_contact_settings_are_refused():
         sim_.ContactConfig(contact_time=0.001, timestep=0.001)
 
 
-def test_simulate_and_catch_commands(tmp_path, capsys):
-    assert bandprec.cli.main(["simulate", "--throws", "2", "--json", str(tmp_path / "s.json")]) == 0
+def test_simulate_and_catch_commands(tmp_path, capsys, monkeypatch):
+    from bandprec_catching.pictures import figures
+
+    # the GIF of every 10th knot, not every 4th: ≈ 30 frames, not 72 (each a 3-D matplotlib draw, ≈ 0.6 s)
+    monkeypatch.setattr(figures, "animate", functools.partial(figures.animate, every=10))
+    # one process: the parallel path is test_envelope's and test_parallel_simulation_equals_the_serial_one's
+    assert bandprec.cli.main(["simulate", "--throws", "1", "--workers", "1", "--json", str(tmp_path / "s.json")]) == 0
     out = capsys.readouterr().out
     assert "served throws" in out and (tmp_path / "s.json").is_file()
     args = ["catch", "--position", "4.2", "0.3", "-0.855", "--velocity", "-3.2", "0", "5.81", "--plot", str(tmp_path)]
