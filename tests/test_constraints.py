@@ -15,7 +15,7 @@ import pytest
 import torch
 from _strategies import arrays, floats
 from _trajectories import ARMATURE, DT, TAU_MAX, VEL_MAX, D, ref_model
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import bandprec
@@ -82,6 +82,10 @@ def test_bounds_equal_pinocchio_and_their_gradient_and_curvature_the_finite_diff
     data = {shift_key(b.name): s for b, s in zip(bounds, shifts)}
     spec = Backward(ROBOT, DT, bounds, 0.0, "none", True, None, None)
     ctx = spec.context(q, q_start, data)
+    # off the kinks of max(0, g + σ): there the residual's derivative jumps (the bounds take 0, as the clip of
+    # eq. 8 does) and a central difference would give half of it (hypothesis finds |v| = q̇* exactly)
+    kinks = [np.abs(b.constraint(ctx) + s) for b, s in zip(bounds, shifts)]
+    assume(all(not (k[np.isfinite(k)] < 1e-4).any() for k in kinks))
     for b, ref in zip(bounds, reference_constraints(q[0], q_start[0], fraction)):
         got = b.constraint(ctx)[0]
         finite = np.isfinite(ref)
