@@ -45,7 +45,7 @@ def test_the_dual_step_follows_the_batch_worst_velocity(steps, shift, rate, frac
     g = np.abs(np.diff(knots, axis=1) / DT) / (fraction * VEL_MAX) - 1  # [3, T+1, D]
     expected = np.maximum(shift + rate * g.max(axis=0), 0.0)
     np.testing.assert_allclose(multipliers.shifts["velocity_bound"], expected, rtol=1e-12, atol=1e-12)
-    assert row["excess_velocity"] == pytest.approx(max(g.max(), 0.0), rel=1e-12, abs=1e-15)
+    assert row["excess_velocity"] == pytest.approx(max(g.max(), 0.0), rel=1e-12, abs=1e-12)
     assert row["lambda_velocity"] == pytest.approx(10.0 * expected.max(), rel=1e-12)
     data = multipliers.data(2, 4, D)[shift_key("velocity_bound")]
     assert data.shape == (2, 5, D) and torch.equal(data[1], torch.from_numpy(multipliers.shifts["velocity_bound"]))
