@@ -1,7 +1,8 @@
 """Hypothesis profiles for the fault-injection suites (tests/test_fuzz_*.py), chosen by ``HYPOTHESIS_PROFILE``.
 
 * ``ci`` (the default, ``make test``): a few examples per suite, so that the suites stay a part of
-  every run of the tests;
+  every run of the tests; derandomized, so that a run of the tests (CI's included) draws the same data as the
+  last one and a failure reproduces (hypothesis still draws and shrinks the data; ``make fuzz`` draws anew);
 * ``fuzz`` (``make fuzz``): ten times as many, a few minutes in all.
 
 Each fault suite scales its examples from ``settings.default.max_examples`` (tests/_fuzz.py). Every
@@ -17,7 +18,7 @@ from collections.abc import Iterator
 import pytest
 from hypothesis import settings
 
-settings.register_profile("ci", max_examples=4, stateful_step_count=4, deadline=None, print_blob=True)
+settings.register_profile("ci", max_examples=4, stateful_step_count=4, deadline=None, print_blob=True, derandomize=True)
 settings.register_profile("fuzz", max_examples=40, stateful_step_count=6, deadline=None, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 

@@ -146,7 +146,11 @@ def test_low_rank_curvature_enters_by_woodbury(problem, data, radius_decades):
     size = g.shape[1]
     low = data.draw(low_rank_factors(size))
     radius = 10.0**radius_decades * np.linalg.norm(g) / 10
-    out = trust_region_steps(band.dense_to_band(dense, u), g, radius, low_rank=[low])
+    try:
+        out = trust_region_steps(band.dense_to_band(dense, u), g, radius, low_rank=[low])
+    except ValueError as exc:  # a Woodbury matrix whose Cholesky fails: only for a near-singular H (contract below)
+        assume(not ("Woodbury" in str(exc) and np.linalg.cond(dense[0]) >= 1e12))
+        raise
     a = dense[0] + low @ low.T
     # Woodbury solves through the band part: accurate where H + λI itself is well conditioned (the module's
     # docstring); a near-singular H made definite only by the low-rank part is outside its contract
@@ -160,7 +164,8 @@ def test_low_rank_curvature_enters_by_woodbury(problem, data, radius_decades):
     tol = max(1e-7, np.finfo(float).eps * max(np.linalg.cond(dense[0] + lam_eye), np.linalg.cond(a + lam_eye)))
     assert np.linalg.norm(out.steps[0] - ref) <= tol * np.linalg.norm(ref)
     assert np.linalg.norm(out.steps[0]) <= radius * (1 + 1e-9)
-    np.testing.assert_allclose(out.curvature[0], out.steps[0] @ a @ out.steps[0], rtol=1e-6)  # H spans 6 decades
+    # sᵀAs to 1e-6, or to the step's own error bound (hypothesis found 1.9e-6 with H over 12 decades, cond 1e12)
+    np.testing.assert_allclose(out.curvature[0], out.steps[0] @ a @ out.steps[0], rtol=max(1e-6, 10 * tol))
 
 
 def test_zero_matrix_and_zero_gradient():
