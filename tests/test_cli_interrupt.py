@@ -31,8 +31,8 @@ def test_ctrl_c_while_starting_is_one_line_and_130(tmp_path, after):
         pytest.skip(f"the command had ended within {after} s: nothing to interrupt")
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
-    if proc.returncode == 0 and "train reaching" in err:  # on a loaded machine this sleep can outlast the start
-        pytest.skip("the command was training when the signal came: a graceful stop (tests/test_train.py)")
+    if proc.returncode == 0 and "train reaching" in err:  # seen in full runs only; alone, the signal lands in time
+        pytest.skip("the command had finished its one-step training when the signal came: nothing was interrupted")
     assert proc.returncode == 130, err
     assert "Traceback" not in err, err
     assert err.strip().splitlines()[-1] == "bandprec: interrupted", err
