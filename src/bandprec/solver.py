@@ -236,8 +236,8 @@ def solve(
         changes which rows of a bound are active, the model takes the predicted active set (the quadratic piece
         beyond each kink, linearized at q) and the step is solved again, up to ACTIVE_SET_ROUNDS times: a
         semismooth Newton step, which the model of the current active set alone cannot foresee."""
-        current = {b.name: b.active_rows(ctx) for b in bounds}
-        masks = current
+        g = [b.constraint(ctx) for b in bounds]
+        masks = {b.name: b.active_rows(ctx, gi) for b, gi in zip(bounds, g)}
         for round_ in range(ACTIVE_SET_ROUNDS + 1):
             if round_ == 0:
                 mctx, mres = ctx, res
@@ -254,7 +254,6 @@ def solve(
             if not bounds or round_ == ACTIVE_SET_ROUNDS:
                 break
             step = -steps.steps.reshape(ctx.q.shape)
-            g = [b.constraint(ctx) for b in bounds]
             ahead = {b.name: np.isfinite(gi) & (gi + b.shift(ctx) + b.change(ctx, step) > 0.0) for b, gi in zip(bounds, g)}
             if all(np.array_equal(ahead[n], masks[n]) for n in masks):
                 break

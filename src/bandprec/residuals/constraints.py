@@ -59,7 +59,7 @@ def _fraction(name: str, value: float) -> float:
 class Bound:
     """A family of limits g(q) ≤ 0, one per knot and joint, as an augmented-Lagrangian residual (module docstring).
 
-    Subclasses give :meth:`constraint` (g, ``[B, T+1, D]``; rows without a limit −∞) and :meth:`_jacobian`
+    Subclasses give :meth:`ratio` (g + 1, ``[B, T+1, D]``; rows without a limit −∞) and :meth:`_jacobian`
     (∂g on the rows as if active, a :class:`RowScaled`).
     """
 
@@ -74,13 +74,13 @@ class Bound:
     def __repr__(self) -> str:
         return f"{type(self).__name__}(fraction={self.fraction:g})"
 
-    def constraint(self, ctx: ResidualContext) -> np.ndarray:
-        """g ``[B, T+1, D]``: ≤ 0 where the limit holds, its excess relative to the limit where it does not."""
+    def ratio(self, ctx: ResidualContext) -> np.ndarray:
+        """The quantity relative to its (fraction of the) limit, |τ|/τ*, |v|/q̇*, |q − c|/h (> 1 over it), ``[B, T+1, D]``."""
         raise NotImplementedError
 
-    def ratio(self, ctx: ResidualContext) -> np.ndarray:
-        """g + 1: the quantity relative to its limit (|τ|/τ*, |v|/q̇*, |q − c|/h; > 1 over it), ``[B, T+1, D]``."""
-        return self.constraint(ctx) + 1.0
+    def constraint(self, ctx: ResidualContext) -> np.ndarray:
+        """g = ratio − 1 ``[B, T+1, D]``: ≤ 0 where the limit holds, its excess relative to the limit where it does not."""
+        return self.ratio(ctx) - 1.0
 
     def shift(self, ctx: ResidualContext) -> np.ndarray | float:
         """σ = λ/μ from the context's data, or 0 where it holds none."""
@@ -93,10 +93,11 @@ class Bound:
             raise ValueError(f"data[{key!r}] must have shape {list(want)} for bound {self.name!r}, got {list(value.shape)}")
         return value
 
-    def active_rows(self, ctx: ResidualContext) -> np.ndarray:
+    def active_rows(self, ctx: ResidualContext, g: np.ndarray | None = None) -> np.ndarray:
         """The rows of the model ``[B, T+1, D]`` bool: those with g + σ > 0, or the predicted active set given in
-        ``ctx.data[model_key(name)]`` (the model of a step that changes the active set, :func:`bandprec.solve`)."""
-        g = self.constraint(ctx)
+        ``ctx.data[model_key(name)]`` (the model of a step that changes the active set, :func:`bandprec.solve`).
+        ``g``: :meth:`constraint`, if computed already."""
+        g = self.constraint(ctx) if g is None else g
         model = ctx.data.get(model_key(self.name))
         if model is None:
             return np.isfinite(g) & (g + self.shift(ctx) > 0.0)
@@ -106,7 +107,7 @@ class Bound:
         """max(0, g + σ); with a predicted active set, g + σ on its rows (the quadratic piece beyond the kink)."""
         g = self.constraint(ctx)
         if model_key(self.name) in ctx.data:
-            return np.where(self.active_rows(ctx), g + self.shift(ctx), 0.0)
+            return np.where(self.active_rows(ctx, g), g + self.shift(ctx), 0.0)
         return np.where(np.isfinite(g), np.maximum(g + self.shift(ctx), 0.0), 0.0)
 
     def jacobian(self, ctx: ResidualContext) -> RowScaled:
@@ -133,8 +134,8 @@ class TorqueBound(Bound):
     offsets = stencil.DYNAMICS_OFFSETS
     quantity = "torque"
 
-    def constraint(self, ctx: ResidualContext) -> np.ndarray:
-        return np.abs(ctx.torque()) / (self.fraction * ctx.robot.max_torque) - 1.0
+    def ratio(self, ctx: ResidualContext) -> np.ndarray:
+        return np.abs(ctx.torque()) / (self.fraction * ctx.robot.max_torque)
 
     def _jacobian(self, ctx: ResidualContext) -> RowScaled:
         tau = ctx.torque()
@@ -148,8 +149,8 @@ class VelocityBound(Bound):
     offsets = (0, 1)
     quantity = "velocity"
 
-    def constraint(self, ctx: ResidualContext) -> np.ndarray:
-        return np.abs(ctx.velocity()) / (self.fraction * ctx.robot.max_velocity) - 1.0
+    def ratio(self, ctx: ResidualContext) -> np.ndarray:
+        return np.abs(ctx.velocity()) / (self.fraction * ctx.robot.max_velocity)
 
     def _jacobian(self, ctx: ResidualContext) -> RowScaled:
         v = ctx.velocity()
@@ -173,14 +174,14 @@ class PositionBound(Bound):
         half = np.where(limited, self.fraction * (np.where(limited, upper, 1.0) - np.where(limited, lower, 0.0)) / 2, np.inf)
         return centre, half
 
-    def constraint(self, ctx: ResidualContext) -> np.ndarray:
+    def ratio(self, ctx: ResidualContext) -> np.ndarray:
         centre, half = self._range(ctx.robot)
         limited = np.isfinite(half)
         q = ctx.window(self.offsets)[:, :, 0]
-        g = np.full(q.shape, -np.inf)
-        g[..., limited] = np.abs(q[..., limited] - centre[limited]) / half[limited] - 1.0
-        g[:, 0] = -np.inf  # q_0: the given start
-        return g
+        ratio = np.full(q.shape, -np.inf)
+        ratio[..., limited] = np.abs(q[..., limited] - centre[limited]) / half[limited]
+        ratio[:, 0] = -np.inf  # q_0: the given start
+        return ratio
 
     def _jacobian(self, ctx: ResidualContext) -> RowScaled:
         centre, half = self._range(ctx.robot)

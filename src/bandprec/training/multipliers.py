@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from bandprec.model.robot import Robot
-from bandprec.residuals.base import ResidualContext
 from bandprec.residuals.constraints import Bound, shift_key
+from bandprec.tasks.metrics import trajectory_context
 
 __all__ = ["SharedMultipliers"]
 
@@ -55,11 +55,7 @@ class SharedMultipliers:
     def update(self, robot: Robot, dt: float, q: torch.Tensor, q_start: torch.Tensor) -> dict[str, float]:
         """The dual-ascent step on the batch's trajectories ``q`` ``[B, T, D]`` (the ones of the step just taken);
         returns log values: per family the worst excess of the batch and the largest multiplier λ."""
-        qn = q.detach().to("cpu", torch.float64).numpy()
-        s = q_start.detach().to("cpu", torch.float64)
-        if s.ndim == 2:
-            s = s[:, None].expand(-1, 2, -1)
-        ctx = ResidualContext(robot, dt, np.ascontiguousarray(qn), np.ascontiguousarray(s.numpy()))
+        ctx = trajectory_context(robot, dt, q, q_start)
         row = {}
         for b in self.bounds:
             g = b.constraint(ctx)

@@ -29,7 +29,7 @@ def position_limit_ratios(robot: bandprec.Robot, q: torch.Tensor | np.ndarray) -
     and h the half-width of [lowerPositionLimit, upperPositionLimit]): > 1 where a plan leaves its limits, 0 for a
     robot without finite limits. ``q`` ``[B, T, D]``."""
     qn = q.detach().to("cpu", torch.float64).numpy() if isinstance(q, torch.Tensor) else np.asarray(q, np.float64)
-    low, high = np.asarray(robot.model.lowerPositionLimit), np.asarray(robot.model.upperPositionLimit)
+    low, high = robot.position_limits  # ±∞ where a joint has none
     finite = np.isfinite(low) & np.isfinite(high)
     if not finite.any():
         return np.zeros(len(qn))
